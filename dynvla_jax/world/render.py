@@ -1,0 +1,320 @@
+"""Sensors: a front camera ray-caster and the front-view semantic BEV, both pure JAX.
+
+Camera: a pinhole camera on the ego (``camera_forward`` ahead of the rear axle, ``camera_height`` up,
+pitched down by ``camera_pitch_deg``). Every pixel's ray is intersected with the ground plane and with
+every object's 3-D box (slab test); the nearest hit wins, which gives correct occlusion. The ground is
+shaded from the analytic road map (asphalt with a procedural texture, lane markings widened to at
+least a pixel so they do not alias away, kerbs, pavements, grass, zebra crossings, stop lines, a
+parking area); boxes are shaded per face, with windows on vehicles, brake lamps and indicators on
+their front and rear faces, a traffic-light gantry whose lit band shows its state, and sky with haze.
+
+BEV: ego-centric grid over the area ahead of the rear axle with one class per cell (schema.BEV_CLASSES).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dynvla_jax.world import config as wconfig
+from dynvla_jax.world import roads
+from dynvla_jax.world import schema
+
+# Colours (RGB in [0, 1]).
+SKY_TOP = jnp.array([0.33, 0.52, 0.82])
+SKY_HORIZON = jnp.array([0.75, 0.84, 0.93])
+ASPHALT = jnp.array([0.33, 0.33, 0.35])
+PARKING = jnp.array([0.27, 0.27, 0.28])
+KERB = jnp.array([0.72, 0.72, 0.70])
+PAVEMENT = jnp.array([0.58, 0.56, 0.53])
+GRASS = jnp.array([0.27, 0.45, 0.20])
+WHITE = jnp.array([0.93, 0.93, 0.93])
+YELLOW = jnp.array([0.92, 0.78, 0.20])
+VEHICLE_PALETTE = jnp.array([[0.80, 0.10, 0.10], [0.10, 0.25, 0.70], [0.90, 0.90, 0.90], [0.15, 0.15, 0.15],
+                             [0.55, 0.55, 0.58], [0.10, 0.50, 0.25], [0.85, 0.55, 0.10], [0.45, 0.20, 0.55]])
+CLOTHES = jnp.array([[0.85, 0.20, 0.20], [0.20, 0.45, 0.85], [0.95, 0.80, 0.20], [0.20, 0.65, 0.30],
+                     [0.90, 0.45, 0.10], [0.75, 0.25, 0.70], [0.95, 0.95, 0.95], [0.30, 0.80, 0.80]])
+GLASS = jnp.array([0.12, 0.16, 0.22])
+BRAKE_ON = jnp.array([1.0, 0.05, 0.05])
+BRAKE_OFF = jnp.array([0.40, 0.06, 0.06])
+INDICATOR_ON = jnp.array([1.0, 0.70, 0.0])
+INDICATOR_OFF = jnp.array([0.45, 0.32, 0.10])
+LAMP_ON = jnp.array([[1.0, 0.1, 0.1], [1.0, 0.8, 0.0], [0.1, 1.0, 0.3]])  # red, yellow, green
+LAMP_OFF = jnp.array([0.12, 0.12, 0.12])
+POLE = jnp.array([0.35, 0.35, 0.38])
+CONE = jnp.array([1.0, 0.45, 0.0])
+
+# Object kinds inside the renderer (agents use schema types; the traffic light adds two kinds).
+KIND_POLE, KIND_SIGNAL = 10, 11
+SIGNAL_BAND = 0.5  # m height of each of the signal head's three lamp bands
+SIGNAL_BOTTOM = 5.0  # m
+
+
+def horizon_row(cfg: wconfig.WorldConfig) -> int:
+  """First image row with any ray pointing at the ground (rows above it see only sky and objects)."""
+  down = np.any(camera_rays(cfg)[..., 2] < -1e-4, axis=1)
+  return int(np.argmax(down)) if down.any() else cfg.image_height
+
+
+def camera_rays(cfg: wconfig.WorldConfig) -> np.ndarray:
+  """Unit ray directions [H, W, 3] in the ego frame (x forward, y left, z up)."""
+  h, w = cfg.image_height, cfg.image_width
+  f = 0.5 * w / math.tan(math.radians(cfg.camera_hfov_deg) / 2)
+  j, i = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+  right = (j - 0.5 * w) / f
+  down = (i - 0.5 * h) / f
+  fwd, left, up = np.ones_like(right), -right, -down
+  p = math.radians(cfg.camera_pitch_deg)
+  d = np.stack([fwd * math.cos(p) + up * math.sin(p), left, -fwd * math.sin(p) + up * math.cos(p)], -1)
+  return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def _texture(x, y, scale):
+  """Cheap deterministic ground texture in [-1, 1]: two crossed triangle waves (no transcendentals),
+  so motion shows on plain asphalt and grass."""
+  a = jnp.abs(jnp.mod(0.93 * scale * x + 0.37 * scale * y, 1.0) - 0.5)
+  b = jnp.abs(jnp.mod(0.61 * scale * y - 0.29 * scale * x + 0.5 * a, 1.0) - 0.5)
+  return 4.0 * (a * b) * 4.0 - 1.0
+
+
+def ground_colour(road: roads.RoadMap, x, y, footprint):
+  """Colour [..., 3] of ground points; ``footprint`` is the metres a pixel covers there."""
+  pts = jnp.stack([x, y], -1)
+  s, d = roads.road_frenet(road, pts)  # [R, ...]
+  on = roads.on_roads(road, s, d)
+  in_j = roads.in_junction(road, pts)
+  shape = (-1,) + (1,) * x.ndim
+  w = road.lane_width.reshape(shape)
+  nf = road.lanes_fwd.reshape(shape).astype(jnp.float32)
+  nb = road.lanes_back.reshape(shape).astype(jnp.float32)
+  length = road.length.reshape(shape)
+  valid = road.valid.reshape(shape)
+  along = (s >= 0) & (s <= length) & valid
+  # Distance beyond the carriageway edge on each side (for kerbs / pavements).
+  beyond = jnp.maximum(-nf * w - d, d - nb * w)
+  kerb = along & (beyond > 0) & (beyond <= 0.25)
+  pave = along & (beyond > 0.25) & (beyond <= 3.0)
+  line_half = jnp.maximum(0.08, 0.6 * footprint)[None]
+  alpha = jnp.clip(0.2 / jnp.maximum(footprint, 1e-3), 0.35, 1.0)
+  centre = on & (jnp.abs(d) < line_half + 0.08)
+  k = jnp.round(d / w)  # nearest lane boundary index (negative: forward side)
+  divider = on & (jnp.abs(d - k * w) < line_half) & (k != 0) & (k > -nf) & (k < nb)
+  dashed = divider & (jnp.mod(s, 9.0) < 3.0)
+  edge = on & ((jnp.abs(d + nf * w - 0.25) < line_half) | (jnp.abs(d - nb * w + 0.25) < line_half))
+  white_any = jnp.any((dashed | edge) & ~in_j[None], axis=0)
+  yellow_any = jnp.any(centre & ~in_j[None], axis=0)
+  carriage = jnp.any(on, axis=0) | in_j
+  tex = _texture(x, y, 1.0)
+  col = jnp.where(carriage[..., None], ASPHALT * (1 + 0.06 * tex[..., None]), GRASS * (1 + 0.15 * tex[..., None]))
+  col = jnp.where((jnp.any(pave, 0) & ~carriage)[..., None], PAVEMENT * (1 + 0.05 * tex[..., None]), col)
+  col = jnp.where((jnp.any(kerb, 0) & ~carriage)[..., None], KERB, col)
+  in_park = road.has_parking & roads.in_rectangle(road.parking, pts)
+  stall = jnp.abs(jnp.mod(x - road.parking[0], 2.6) - 1.3) > 1.3 - jnp.maximum(0.06, 0.5 * footprint)
+  park_col = jnp.where(stall[..., None], WHITE * 0.8, PARKING * (1 + 0.05 * tex[..., None]))
+  col = jnp.where((in_park & ~carriage)[..., None], park_col, col)
+  a = alpha[..., None]
+  col = jnp.where(white_any[..., None], a * WHITE + (1 - a) * col, col)
+  col = jnp.where(yellow_any[..., None], a * YELLOW + (1 - a) * col, col)
+  # Stop line and zebra crossing.
+  sl = road.stop_line
+  stop = (road.has_stop_line & (jnp.abs(x - sl[0, 0]) < jnp.maximum(0.25, 0.6 * footprint))
+          & (y <= sl[0, 1]) & (y >= sl[1, 1]))
+  zebra = (road.has_crosswalk & roads.in_rectangle(road.crosswalk, pts)
+           & (jnp.mod(y - road.crosswalk[1], 1.2) < 0.6))
+  col = jnp.where((stop | zebra)[..., None], a * WHITE + (1 - a) * col, col)
+  return col
+
+
+VISIBLE_OBJECTS = 8  # boxes ray-traced per frame: the nearest ones in front of the camera
+
+
+def _box_hits(origin, dirs, obj):
+  """Nearest hit of every ray among the object boxes (slab test, one box at a time).
+
+  Returns, per ray, the hit distance (inf: none), the index of the box hit, the entry face's axis
+  (0 x, 1 y, 2 z, in the box frame) and sign, and the hit point in the box frame. Looping over boxes
+  with a running minimum keeps every intermediate at image size, which XLA fuses well on CPU.
+  """
+  dx, dy, dz = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+  inv_dz = 1.0 / jnp.where(jnp.abs(dz) < 1e-9, 1e-9, dz)
+  shape = dx.shape
+  best_t = jnp.full(shape, jnp.inf)
+  best_k = jnp.zeros(shape, jnp.int32)
+  best_axis = jnp.zeros(shape, jnp.int32)
+  best_sign = jnp.zeros(shape)
+  best_local = jnp.zeros(shape + (3,))
+  for k in range(obj.shape[1]):
+    cx, cy, hdg, ln, wd, z0, z1 = (obj[i, k] for i in range(7))
+    c, s = jnp.cos(hdg), jnp.sin(hdg)
+    ox, oy = origin[0] - cx, origin[1] - cy
+    lox, loy, loz = c * ox + s * oy, -s * ox + c * oy, origin[2]
+    ldx = c * dx + s * dy
+    ldy = -s * dx + c * dy
+    inv_x = 1.0 / jnp.where(jnp.abs(ldx) < 1e-9, 1e-9, ldx)
+    inv_y = 1.0 / jnp.where(jnp.abs(ldy) < 1e-9, 1e-9, ldy)
+    tx1, tx2 = (-0.5 * ln - lox) * inv_x, (0.5 * ln - lox) * inv_x
+    ty1, ty2 = (-0.5 * wd - loy) * inv_y, (0.5 * wd - loy) * inv_y
+    tz1, tz2 = (z0 - loz) * inv_dz, (z1 - loz) * inv_dz
+    txn, tyn, tzn = jnp.minimum(tx1, tx2), jnp.minimum(ty1, ty2), jnp.minimum(tz1, tz2)
+    tmin = jnp.maximum(jnp.maximum(txn, tyn), tzn)
+    tmax = jnp.minimum(jnp.minimum(jnp.maximum(tx1, tx2), jnp.maximum(ty1, ty2)), jnp.maximum(tz1, tz2))
+    closer = (tmax >= tmin) & (tmin > 0.0) & (tmin < best_t)
+    axis = jnp.where(tmin == txn, 0, jnp.where(tmin == tyn, 1, 2))
+    sign = jnp.where(axis == 0, jnp.where(tx1 < tx2, -1.0, 1.0),
+                     jnp.where(axis == 1, jnp.where(ty1 < ty2, -1.0, 1.0), jnp.where(tz1 < tz2, -1.0, 1.0)))
+    local = jnp.stack([lox + tmin * ldx, loy + tmin * ldy, loz + tmin * dz], -1)
+    best_t = jnp.where(closer, tmin, best_t)
+    best_k = jnp.where(closer, k, best_k)
+    best_axis = jnp.where(closer, axis, best_axis)
+    best_sign = jnp.where(closer, sign, best_sign)
+    best_local = jnp.where(closer[..., None], local, best_local)
+  return best_t, best_k, best_axis, best_sign, best_local
+
+
+def _visible(obj: jax.Array, origin: jax.Array, heading: jax.Array, n: int) -> jax.Array:
+  """Indices [n] of the boxes nearest to the camera among those not behind it."""
+  c, s = jnp.cos(heading), jnp.sin(heading)
+  rx, ry = obj[0] - origin[0], obj[1] - origin[1]
+  fwd = c * rx + s * ry
+  reach = 0.5 * jnp.maximum(obj[3], obj[4])
+  dist = jnp.sqrt(rx * rx + ry * ry)
+  key = jnp.where(fwd + reach > 0.0, dist, 1e6 + dist)
+  return jnp.argsort(key)[:n]
+
+
+def _object_colour(kind, color, brake, signal, light_state, axis, sign, local, size):
+  """Colour of the hit point on one object face (all args already gathered for the hit object)."""
+  ln, wd, z1 = size[..., 0], size[..., 1], size[..., 2]
+  lx, ly, lz = local[..., 0], local[..., 1], local[..., 2]
+  zf = lz / jnp.maximum(z1, 1e-3)
+  shade = jnp.where(axis == 2, 1.0, jnp.where(axis == 0, 0.82, 0.66))[..., None]
+  vehicle = VEHICLE_PALETTE[color % 8]
+  # Vehicles: glass band, lamps on front/rear faces.
+  body = jnp.where(((zf > 0.62) & (zf < 0.93) & (axis != 2))[..., None], GLASS, vehicle)
+  end_face = axis == 0
+  rear = end_face & (sign < 0)
+  lamp_band = (zf > 0.42) & (zf < 0.58)
+  yf = ly / jnp.maximum(0.5 * wd, 1e-3)  # -1 right edge .. +1 left edge
+  outer = jnp.abs(yf) > 0.72
+  inner = (jnp.abs(yf) > 0.38) & ~outer
+  brake_col = jnp.where(brake[..., None], BRAKE_ON, BRAKE_OFF)
+  left_on = (signal == 1) | (signal == 3)
+  right_on = (signal == 2) | (signal == 3)
+  # On the rear face the vehicle's left is at +y local; the front face likewise (box frame).
+  ind_on = jnp.where(yf > 0, left_on, right_on)
+  ind_col = jnp.where(ind_on[..., None], INDICATOR_ON, INDICATOR_OFF)
+  body = jnp.where((rear & lamp_band & inner)[..., None], brake_col, body)
+  body = jnp.where((end_face & lamp_band & outer)[..., None], ind_col, body)
+  body = jnp.where((end_face & ~rear & lamp_band & inner)[..., None], jnp.array([0.95, 0.95, 0.85]), body)
+  veh_col = body * jnp.where((end_face & lamp_band & (inner | outer))[..., None], 1.0, shade)
+  # Pedestrians / cyclists: legs, torso, head.
+  person = jnp.where((zf < 0.48)[..., None], jnp.array([0.15, 0.17, 0.30]),
+                     jnp.where((zf < 0.86)[..., None], CLOTHES[color % 8], jnp.array([0.85, 0.68, 0.55])))
+  person = person * shade
+  cone = jnp.where(((zf > 0.5) & (zf < 0.7))[..., None], WHITE, CONE) * shade
+  pole = POLE * shade
+  band = jnp.floor((lz - SIGNAL_BOTTOM) / SIGNAL_BAND).astype(jnp.int32)  # 0 green, 1 yellow, 2 red
+  lamp = 2 - jnp.clip(band, 0, 2)  # LAMP_ON index: 0 red, 1 yellow, 2 green
+  lit = ((light_state == 3) & (lamp == 0)) | ((light_state == 2) & (lamp == 1)) | ((light_state == 1) & (lamp == 2))
+  facing = end_face & (sign > 0)
+  signal_col = jnp.where((lit & facing)[..., None], LAMP_ON[lamp], LAMP_OFF)
+  out = jnp.where((kind == schema.VEHICLE)[..., None], veh_col, cone)
+  out = jnp.where(((kind == schema.PEDESTRIAN) | (kind == schema.CYCLIST))[..., None], person, out)
+  out = jnp.where((kind == KIND_POLE)[..., None], pole, out)
+  out = jnp.where((kind == KIND_SIGNAL)[..., None], signal_col, out)
+  return out
+
+
+def render_camera(cfg: wconfig.WorldConfig, rays: jax.Array, ego_pose: jax.Array, obj: jax.Array,
+                  obj_kind: jax.Array, obj_color: jax.Array, obj_brake: jax.Array, obj_signal: jax.Array,
+                  road: roads.RoadMap, light_state: jax.Array) -> jax.Array:
+  """One camera image uint8 [H, W, 3].
+
+  Args:
+    rays: camera_rays(cfg) [H, W, 3].
+    ego_pose: rear-axle (x, y, heading) in the world.
+    obj: [7, K] boxes (cx, cy, heading, length, width, z_bottom, z_top); invalid ones far away.
+    obj_kind, obj_color, obj_brake, obj_signal: [K].
+    light_state: the traffic light's state now (schema.LIGHT_STATES index).
+  """
+  c, s = jnp.cos(ego_pose[2]), jnp.sin(ego_pose[2])
+  dirs = jnp.stack([c * rays[..., 0] - s * rays[..., 1], s * rays[..., 0] + c * rays[..., 1], rays[..., 2]], -1)
+  origin = jnp.stack([ego_pose[0] + cfg.camera_forward * c, ego_pose[1] + cfg.camera_forward * s,
+                      jnp.float32(cfg.camera_height)])
+  # Ground, only on the rows that can see it (the horizon row is fixed: the ground is flat).
+  h0 = horizon_row(cfg)
+  dl = dirs[h0:]
+  down = dl[..., 2] < -1e-4
+  t_ground = jnp.where(down, -origin[2] / jnp.where(down, dl[..., 2], -1.0), jnp.inf)
+  f = 0.5 * cfg.image_width / math.tan(math.radians(cfg.camera_hfov_deg) / 2)
+  # Metres a pixel covers on the ground (longer along the view direction at grazing angles).
+  footprint = t_ground / f * (1.0 + 0.35 / jnp.maximum(-dl[..., 2], 0.05))
+  gx = jnp.where(down, origin[0] + t_ground * dl[..., 0], 0.0)
+  gy = jnp.where(down, origin[1] + t_ground * dl[..., 1], 0.0)
+  ground = ground_colour(road, gx, gy, jnp.where(down, footprint, 1.0))
+  pad = lambda a, v: jnp.concatenate([jnp.full((h0,) + a.shape[1:], v, a.dtype), a], 0)  # noqa: E731
+  ground, t_ground, down = pad(ground, 0.0), pad(t_ground, jnp.inf), pad(down, False)
+  # Sky gradient by elevation.
+  elev = jnp.clip(dirs[..., 2] * 3.0, 0.0, 1.0)[..., None]
+  sky = SKY_HORIZON * (1 - elev) + SKY_TOP * elev
+  # Boxes: the nearest VISIBLE_OBJECTS in front of the camera.
+  vis = _visible(obj, origin, ego_pose[2], min(VISIBLE_OBJECTS, obj.shape[1]))
+  obj_v = obj[:, vis]
+  t_near, k_near, axis, sign, local_n = _box_hits(origin, dirs, obj_v)
+  nearest = vis[k_near]
+  size = jnp.stack([obj[3], obj[4], obj[6]], -1)[nearest]
+  obj_col = _object_colour(obj_kind[nearest], obj_color[nearest], obj_brake[nearest], obj_signal[nearest],
+                           light_state, axis, sign, local_n, size)
+  box_first = t_near < t_ground
+  col = jnp.where(box_first[..., None], obj_col, jnp.where(down[..., None], ground, sky))
+  dist = jnp.minimum(t_near, t_ground)
+  haze = (1.0 - jnp.exp(-jnp.where(jnp.isfinite(dist), dist, 1e4) / 180.0))[..., None]
+  col = jnp.where((box_first | down)[..., None], col * (1 - haze) + SKY_HORIZON * haze, col)
+  return jnp.clip(jnp.round(col * 255.0), 0, 255).astype(jnp.uint8)
+
+
+def bev_cells(cfg: wconfig.WorldConfig) -> np.ndarray:
+  """Cell centres [Hb, Wb, 2] in the ego frame: row i forward, column j from left to right."""
+  xs = (np.arange(cfg.bev_height) + 0.5) * cfg.bev_forward_m / cfg.bev_height
+  ys = cfg.bev_lateral_m * (0.5 - (np.arange(cfg.bev_width) + 0.5) / cfg.bev_width)
+  gx, gy = np.meshgrid(xs, ys, indexing="ij")
+  return np.stack([gx, gy], -1).astype(np.float32)
+
+
+def render_bev(cfg: wconfig.WorldConfig, cells: jax.Array, ego_pose: jax.Array, agent_box: jax.Array,
+               agent_kind: jax.Array, agent_valid: jax.Array, road: roads.RoadMap) -> jax.Array:
+  """One BEV map uint8 [Hb, Wb] (schema.BEV_CLASSES) around ``ego_pose``; agent_box [A, 5] world."""
+  c, s = jnp.cos(ego_pose[2]), jnp.sin(ego_pose[2])
+  x = ego_pose[0] + c * cells[..., 0] - s * cells[..., 1]
+  y = ego_pose[1] + s * cells[..., 0] + c * cells[..., 1]
+  pts = jnp.stack([x, y], -1)
+  cell = max(cfg.bev_forward_m / cfg.bev_height, cfg.bev_lateral_m / cfg.bev_width)
+  sf, df = roads.road_frenet(road, pts)
+  on = roads.on_roads(road, sf, df)
+  in_j = roads.in_junction(road, pts)
+  shape = (-1,) + (1,) * x.ndim
+  w = road.lane_width.reshape(shape)
+  nf = road.lanes_fwd.reshape(shape).astype(jnp.float32)
+  nb = road.lanes_back.reshape(shape).astype(jnp.float32)
+  k = jnp.round(df / w)
+  marking = on & (jnp.abs(df - k * w) < 0.5 * cell) & (k > -nf - 0.5) & (k < nb + 0.5) & ~in_j[None]
+  cls = jnp.where(jnp.any(on, 0) | in_j, 1, 0)
+  cls = jnp.where(jnp.any(marking, 0), 2, cls)
+  # Agents: point-in-box per cell, one agent at a time (cells within 0.35 cell of a box count, so
+  # pedestrians and cones stay visible at coarse resolutions). Vehicles are drawn last and win.
+  agent_cls = jnp.where(agent_kind == schema.VEHICLE, 3, jnp.where(agent_kind == schema.STATIC, 5, 4))
+  rank = jnp.zeros_like(cls)
+  for a in range(agent_box.shape[0]):
+    b = agent_box[a]
+    ca, sa = jnp.cos(b[2]), jnp.sin(b[2])
+    dx, dy = x - b[0], y - b[1]
+    inside = ((jnp.abs(ca * dx + sa * dy) <= 0.5 * b[3] + 0.35 * cell)
+              & (jnp.abs(-sa * dx + ca * dy) <= 0.5 * b[4] + 0.35 * cell) & agent_valid[a])
+    r = jnp.where(agent_kind[a] == schema.VEHICLE, 3, jnp.where(agent_kind[a] == schema.STATIC, 1, 2))
+    take = inside & (r > rank)
+    cls = jnp.where(take, agent_cls[a], cls)
+    rank = jnp.where(take, r, rank)
+  return cls.astype(jnp.uint8)

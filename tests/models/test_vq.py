@@ -1,0 +1,78 @@
+"""Vector quantizer: straight-through gradient, nearest code, loss values, usage stats, restarts."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dynvla_jax.models import vq
+
+
+def _apply(codebook, e, beta=0.25):
+  m = vq.VectorQuantizer(num_codes=codebook.shape[0], dim=codebook.shape[1], beta=beta)
+  return m.apply({"params": {"codebook": codebook}}, e)
+
+
+def test_nearest_code_hand_example():
+  codebook = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+  e = jnp.array([[[0.9, 0.1], [0.1, 0.2], [0.2, 0.8]]])
+  _, aux = _apply(codebook, e)
+  np.testing.assert_array_equal(aux["indices"], [[1, 0, 2]])
+
+
+def test_nearest_code_matches_brute_force():
+  k1, k2 = jax.random.split(jax.random.key(0))
+  codebook = jax.random.normal(k1, (16, 8))
+  e = jax.random.normal(k2, (4, 5, 8))
+  brute = np.argmin(((np.asarray(e)[..., None, :] - np.asarray(codebook)) ** 2).sum(-1), axis=-1)
+  np.testing.assert_array_equal(vq.nearest_code(e, codebook), brute)
+
+
+def test_straight_through_gradient_is_identity():
+  codebook = jax.random.normal(jax.random.key(1), (8, 4))
+  e = jax.random.normal(jax.random.key(2), (1, 3, 4))
+  jac = jax.jacobian(lambda x: _apply(codebook, x)[0])(e)  # [1, 3, 4, 1, 3, 4]
+  np.testing.assert_allclose(jac.reshape(12, 12), np.eye(12), atol=1e-6)
+  q, aux = _apply(codebook, e)
+  np.testing.assert_allclose(q, codebook[aux["indices"]], atol=1e-6)  # forward value is the code
+
+
+def test_loss_values_and_stop_gradients_on_a_hand_example():
+  codebook = jnp.array([[0.0, 0.0], [2.0, 0.0]])
+  e = jnp.array([[[0.5, 0.0]]])  # nearest code 0, squared error (0.25 + 0) / 2 = 0.125 per term
+  _, aux = _apply(codebook, e)
+  assert int(aux["indices"][0, 0]) == 0
+  np.testing.assert_allclose(aux["codebook_loss"], 0.125)
+  np.testing.assert_allclose(aux["commitment_loss"], 0.125)
+  np.testing.assert_allclose(aux["loss"], 0.125 + 0.25 * 0.125)
+  g_e = jax.grad(lambda x: _apply(codebook, x)[1]["loss"])(e)
+  np.testing.assert_allclose(g_e, [[[0.25 * 2 * 0.5 / 2, 0.0]]])  # only the commitment term reaches e
+  g_c = jax.grad(lambda c: _apply(c, e)[1]["loss"])(codebook)
+  np.testing.assert_allclose(g_c, [[-2 * 0.5 / 2, 0.0], [0.0, 0.0]])  # only the codebook term reaches C
+
+
+def test_usage_stats():
+  stats = vq.usage_stats(jnp.array([[0, 0], [1, 3]]), num_codes=4)
+  np.testing.assert_array_equal(stats["counts"], [2, 1, 0, 1])
+  assert int(stats["active_codes"]) == 3
+  np.testing.assert_allclose(stats["perplexity"], np.exp(-(0.5 * np.log(0.5) + 2 * 0.25 * np.log(0.25))), rtol=1e-6)
+  one = vq.stats_from_counts(jnp.array([0.0, 5.0, 0.0]))
+  assert int(one["active_codes"]) == 1 and float(one["perplexity"]) == pytest.approx(1.0)
+
+
+def test_usage_ema_and_dead_code_restart():
+  usage = vq.update_usage_ema(jnp.full(4, 0.25), jnp.array([4.0, 0.0, 0.0, 0.0]), decay=0.5)
+  np.testing.assert_allclose(usage, [0.625, 0.125, 0.125, 0.125])
+  codebook = jnp.arange(8.0).reshape(4, 2)
+  usage = jnp.array([0.7, 0.3, 0.0, 0.0])
+  cands = jnp.full((5, 2), 100.0)
+  new, new_usage, n = vq.restart_dead_codes(codebook, usage, cands, jax.random.key(0), noise_std=0.0)
+  assert int(n) == 2
+  np.testing.assert_array_equal(new[:2], codebook[:2])
+  np.testing.assert_array_equal(new[2:], cands[:2])
+  np.testing.assert_allclose(new_usage, [0.7, 0.3, 0.25, 0.25])
+
+
+def test_wrong_code_width_raises():
+  with pytest.raises(ValueError, match="expected"):
+    _apply(jnp.zeros((4, 3)), jnp.zeros((1, 2, 5)))
