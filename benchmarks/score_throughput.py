@@ -6,8 +6,9 @@ plans on each of S random scenes (curved multi-lane roads, 12 agent slots, 128 r
 ``pdm.pdm_score_group`` -- simulation (LQR + bicycle) of every candidate and of each scene's reference,
 then NC, DAC, TTC, comfort, EP, PDMS -- and reports the steady-state rate after compilation.
 
-Run: ``python -m benchmarks.score_throughput [--scenes 64 --group 16 --repeats 10]``; prints one JSON
-object. Not a test: numbers depend on the machine and its load.
+Run: ``python -m benchmarks.score_throughput [--scenes 64 --group 16 --repeats 10 --mode group|single]``;
+prints one JSON object (``--mode single`` scores every row with ``pdm.pdm_score``, simulating its
+reference too, as offline evaluation does). Not a test: numbers depend on the machine and its load.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ def main(argv: list[str] | None = None) -> dict:
   ap.add_argument("--agents", type=int, default=12, help="agent slots per scene")
   ap.add_argument("--repeats", type=int, default=10, help="timed calls after the compiling one")
   ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--mode", choices=("group", "single"), default="group",
+                  help="group: pdm_score_group (G plans per scene, one reference simulation per scene); "
+                       "single: pdm_score on scenes x group rows, each simulating its own reference")
   args = ap.parse_args(argv)
 
   rng = np.random.default_rng(args.seed)
@@ -38,21 +42,29 @@ def main(argv: list[str] | None = None) -> dict:
   noise = rng.normal(size=(args.scenes, args.group, 8, 3)) * np.array([0.6, 0.4, 0.04])
   noise *= np.linspace(0.0, 2.0, args.group)[None, :, None, None]  # from exact to very noisy
   candidates = (expert[:, None] + noise).astype(np.float32)
+  if args.mode == "single":  # one row per candidate, the scene and reference repeated
+    rep = lambda x: np.repeat(np.asarray(x), args.group, axis=0)
+    scene, ego, expert = jax.tree.map(rep, scene), rep(ego), rep(expert)
+    candidates = candidates.reshape((-1, 8, 3))
+    score = pdm.pdm_score
+  else:
+    score = pdm.pdm_score_group
   scene = jax.device_put(scene)
   candidates, ego, expert = jax.device_put((candidates, ego, expert))
 
   t0 = time.perf_counter()
-  out = jax.block_until_ready(pdm.pdm_score_group(candidates, ego, scene, expert))
+  out = jax.block_until_ready(score(candidates, ego, scene, expert))
   compile_s = time.perf_counter() - t0
   times = []
   for _ in range(args.repeats):
     t = time.perf_counter()
-    out = jax.block_until_ready(pdm.pdm_score_group(candidates, ego, scene, expert))
+    out = jax.block_until_ready(score(candidates, ego, scene, expert))
     times.append(time.perf_counter() - t)
   batch = args.scenes * args.group
   med = float(np.median(times))
   report = {
       "trajectories_per_s": round(batch / med, 1),
+      "mode": args.mode,
       "batch": batch,
       "scenes": args.scenes,
       "group": args.group,

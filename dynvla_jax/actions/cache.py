@@ -93,6 +93,7 @@ def encode_cached(tokenizer: fast.FastTokenizer, trajectories: Any, cache_path: 
       np.savez(f, key=np.array(key), ids=ids, lengths=lengths)
       f.flush()
       os.fsync(f.fileno())
+    os.chmod(tmp, 0o644)  # mkstemp makes the file private; a cache is shared like any other output
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):

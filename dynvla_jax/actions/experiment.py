@@ -51,6 +51,8 @@ class ExperimentConfig:
   compare_scales: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0, 80.0)
   ade_target: float = 0.1  # m; the round-trip target at the default scale
   tokens_goal: float = 16.0  # the goal for mean tokens per trajectory (must beat 24)
+  heading_target: float = 0.1  # rad; the study recommends only representations whose worst heading
+  # error at the default scale is below this (a path-derived heading can flip near stops)
   naive_bins: int = 256  # bins per dimension of the naive-binning reference (RT-2 / OpenVLA style)
   synthetic_seed: int = 0  # seed of the synthetic source (the test split uses seed + 1)
   world_cache_dir: str | None = None  # read / fill the world's shard cache here instead of regenerating
@@ -68,6 +70,8 @@ class ExperimentConfig:
     _check(0.0 < self.ade_target <= 10.0, "ade_target", "a number in (0, 10] (m)", self.ade_target)
     _check(0.0 < self.tokens_goal <= NAIVE_TOKENS, "tokens_goal", f"a number in (0, {NAIVE_TOKENS}]",
            self.tokens_goal)
+    _check(0.0 < self.heading_target <= math.pi, "heading_target", "a number in (0, pi] (rad)",
+           self.heading_target)
     _check(isinstance(self.naive_bins, int) and 2 <= self.naive_bins <= 65536, "naive_bins",
            "an int in [2, 65536]", self.naive_bins)
 
@@ -147,13 +151,24 @@ def compare_representations(train: np.ndarray, test: np.ndarray, config: Experim
       except ValueError as e:  # the alphabet outgrew the vocabulary at this scale
         rows[_scale_key(s)] = {"error": str(e)}
     ok = [r for r in rows.values() if "error" not in r]
+    at_default = _measure(train, test, config.fast.replace(representation=rep))
     out[rep] = {
         "scales": rows,
         "tokens_at_ade_target": _tokens_at([r["ade_m"] for r in ok], [r["tokens_mean"] for r in ok],
                                            config.ade_target),
+        "heading_max_rad_at_default_scale": at_default["heading_max_rad"],
     }
   ranked = [(v["tokens_at_ade_target"], k) for k, v in out.items() if v["tokens_at_ade_target"] is not None]
-  return {"by_representation": out, "fewest_tokens_at_ade_target": min(ranked)[1] if ranked else None}
+  safe = [(t, k) for t, k in ranked if out[k]["heading_max_rad_at_default_scale"] <= config.heading_target]
+  return {
+      "by_representation": out,
+      # Position only: fewest tokens at the target ADE.
+      "fewest_tokens_at_ade_target": min(ranked)[1] if ranked else None,
+      # The criterion behind FastConfig's default: the same, among representations whose heading holds.
+      "recommended": min(safe)[1] if safe else None,
+      "criterion": f"fewest mean tokens at ADE = {config.ade_target} m among representations with "
+                   f"heading max error <= {config.heading_target} rad at scale {config.fast.scale:g}",
+  }
 
 
 def _scale_key(s: float) -> str:
@@ -179,7 +194,8 @@ def _plot(path: str, summary: dict[str, Any], config: ExperimentConfig) -> None:
   for s, x, y in zip(rows, xs, ys):
     ax.annotate(f"scale {s}", (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8)
   nb = summary["naive_binning"]
-  ax.plot([NAIVE_TOKENS], [nb["ade_m"]], "s", color="tab:red", label=f"naive binning ({config.naive_bins} bins)")
+  ax.plot([NAIVE_TOKENS], [nb["ade_m"]], "s", color="tab:red",
+          label=f"naive binning ({config.naive_bins} bins)")
   ax.axhline(config.ade_target, color="tab:green", ls=":", label=f"ADE target {config.ade_target} m")
   ax.axvline(config.tokens_goal, color="tab:gray", ls=":", label=f"token goal {config.tokens_goal:g}")
   ax.set_xlabel("mean FAST tokens per trajectory (test split)")

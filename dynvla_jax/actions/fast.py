@@ -36,28 +36,30 @@ has a DC coefficient, sqrt(T) * scale * z0); otherwise a car waiting at a red li
 creeping forward by ~0.3 m.
 
 Measurement (world ``small`` preset: 4096 train / 1024 test trajectories, vocab 1024; ``python -m
-experiments.fast --preset small --workdir D --compare``, D/summary.json "representations"). Mean BPE
-tokens per test trajectory at round-trip ADE = 0.1 m (log-log interpolation between scales 5..80),
-and the heading error at scale 10:
+experiments.fast --preset small --workdir D --compare``, D/summary.json "representations"; the world
+was still being tuned when this was measured, rerun to refresh). Mean BPE tokens per test trajectory
+at round-trip ADE = 0.1 m (log-log interpolation between scales 5..80) and the heading error at
+scale 10:
     representation   tokens @ ADE 0.1 m   heading MAE / max at scale 10
-    absolute         8.35                 0.010 / -     rad
-    absolute_xy      5.99                 0.031 / -     rad
-    delta            6.56                 0.007 / 0.064 rad
-    delta_xy         4.78                 0.011 / 0.570 rad
+    absolute         8.27                 0.010 / 0.092 rad
+    absolute_xy      6.00                 0.032 / 2.704 rad
+    delta            6.57                 0.007 / 0.068 rad
+    delta_xy         4.87                 0.010 / 1.434 rad
 Deltas beat absolute poses (per-step motion spans ~4 m instead of ~60 m, so a rounding step is
-finer). Dropping heading saves ~1.8 tokens more, but the path-derived heading breaks down where the
-car creeps or stops inside a turn: a chord shorter than its own quantization noise points anywhere
-(2% of poses off by > 0.1 rad, up to 0.57 rad, against <= 0.064 rad with heading encoded). A 0.5 rad
-heading blip over 0.5 s is a 1 rad/s yaw rate, beyond the PDM comfort bound of 0.95 rad/s, so the
-default is ``delta``: the fewest tokens among the representations whose heading is as good as the
-rounding allows. The tiny preset (512 / 64) ranks them the same way (7.29 tokens for delta, 5.39
-for delta_xy at 0.1 m).
+finer). Dropping heading saves ~1.7 tokens more, but the path-derived heading breaks down where the
+car creeps or stops, e.g. inside a turn: a chord not much longer than its own quantization noise
+points anywhere (up to 1.4 rad off, against <= 0.07 rad with heading encoded). A 0.5 rad heading
+blip over 0.5 s is already a 1 rad/s yaw rate, beyond the PDM comfort bound of 0.95 rad/s. So the
+default is ``delta``: the fewest tokens at equal ADE among the representations whose heading error
+stays below 0.1 rad (summary.json "recommended"). The tiny preset (512 / 64, vocab 512) ranks them
+the same way (delta 7.11, delta_xy 5.31 tokens at 0.1 m; the absolute ones do not reach 0.1 m below
+scale 80, whose alphabet exceeds that vocabulary).
 
 Precision note: with T = 8 and [-1, 1] normalization, a DCT coefficient spans only about
 2 * sqrt(8) * scale levels (57 at scale 10), so the rounding step of the dominant "progress"
 coefficient is ~1/57 of the data's range. This, not BPE, sets the round-trip error; ``scale`` trades
-it for tokens. At FAST's default scale 10 the world gives ADE ~0.20 m with ~4.5 tokens; ADE 0.1 m
-needs scale ~20 (~6.5 tokens), still far below the 24 of naive binning.
+it for tokens. At FAST's default scale 10 the world gives ADE ~0.20 m with ~4.6 tokens (max 14);
+ADE 0.1 m needs scale ~20 (~6.6 tokens, max 17), still far below the 24 of naive binning.
 """
 
 from __future__ import annotations
@@ -202,7 +204,10 @@ def to_representation(traj: np.ndarray, representation: str) -> np.ndarray:
 
 
 def heading_from_path(xy: np.ndarray, min_chord: float) -> np.ndarray:
-  """Rear-axle heading [B, 8] of the polyline origin -> xy [B, 8, 2], see the module docstring."""
+  """Rear-axle headings [B, 8] along the polyline origin -> xy[:, 0] -> .. -> xy[:, 7] (xy [B, 8, 2]).
+
+  See the module docstring; ``min_chord`` is in metres.
+  """
   pts = np.concatenate([np.zeros_like(xy[:, :1]), xy], axis=1)  # [B, 9, 2], the origin first
   chord = np.diff(pts, axis=1)  # [B, 8, 2]: chord j ends at pose j
   length = np.linalg.norm(chord, axis=-1)
@@ -296,6 +301,8 @@ class FastTokenizer:
     # Decode table: token id -> its symbols as integers (-1 padded). BPE decoding is concatenation of
     # token strings, so a lookup decodes a whole batch with numpy gathers.
     vocab = bpe.get_vocab()
+    if sorted(vocab.values()) != list(range(self.num_tokens)):
+      raise ValueError("BPE model: expected token ids 0 .. num_tokens - 1 without gaps")
     width = max(len(s) for s in vocab)
     self._token_len = np.zeros(self.num_tokens, np.int64)
     self._token_sym = np.full((self.num_tokens, width), -1, np.int64)

@@ -105,10 +105,11 @@ def evaluate(trajectories, sample: Any, *, batch_size: int = 64,
   def summary(mask: np.ndarray) -> dict[str, float]:
     out = {k: float(values[k][mask].mean()) if mask.any() else float("nan") for k in METRICS}
     app = mask & (values["light_applicable"] > 0)
-    out["light_compliance_applicable"] = float(values["light_compliance"][app].mean()) if app.any() else float("nan")
+    light = values["light_compliance"][app]
+    out["light_compliance_applicable"] = float(light.mean()) if app.any() else float("nan")
     return out
 
-  everything = np.ones(n, bool)
-  per_family = {name: summary(fam == i) for i, name in enumerate(families) if np.any(fam == i)}
-  return {"overall": summary(everything), "per_family": per_family, "count": int(n),
-          "count_per_family": {name: int(np.sum(fam == i)) for i, name in enumerate(families) if np.any(fam == i)}}
+  present = [(i, name) for i, name in enumerate(families) if np.any(fam == i)]
+  return {"overall": summary(np.ones(n, bool)),
+          "per_family": {name: summary(fam == i) for i, name in present},
+          "count": int(n), "count_per_family": {name: int(np.sum(fam == i)) for i, name in present}}

@@ -5,14 +5,14 @@ Part of the PDM Score that DynVLA (seeds/000_4e724676378177d8.txt) reports and o
 over the 41 states at 0.1 s; each call is a fixed linear map of the signal, so it is precomputed here
 once as a 41 x 41 matrix and applied with a matmul (batched, jit-friendly):
 
-| signal                         | smoothing / derivative                                  | bound            |
-| ------------------------------ | ------------------------------------------------------- | ---------------- |
-| longitudinal acceleration      | window 41, order 2                                      | (-4.05, 2.40)    |
-| lateral acceleration           | window 41, order 2                                      | abs < 4.89       |
-| jerk (of hypot(ax, ay))        | window 8, order 2, then d/dt window 41, order 2         | abs < 8.37       |
-| longitudinal jerk (of ax)      | window 8, order 2, then d/dt window 41, order 2         | abs < 4.13       |
-| yaw rate (unwrapped heading)   | d/dt, window 5, order 2                                 | abs < 0.95       |
-| yaw acceleration               | d2/dt2, window 5, order 3                               | abs < 1.93       |
+| signal                       | smoothing / derivative                           | bound          |
+| ---------------------------- | ------------------------------------------------ | -------------- |
+| longitudinal acceleration    | window 41, order 2                               | (-4.05, 2.40)  |
+| lateral acceleration         | window 41, order 2                               | abs < 4.89     |
+| jerk (of hypot(ax, ay))      | window 8, order 2, then d/dt window 41, order 2  | abs < 8.37     |
+| longitudinal jerk (of ax)    | window 8, order 2, then d/dt window 41, order 2  | abs < 4.13     |
+| yaw rate (unwrapped heading) | d/dt, window 5, order 2                          | abs < 0.95     |
+| yaw acceleration             | d2/dt2, window 5, order 3                        | abs < 1.93     |
 
 The windows are NAVSIM's effective ones, quirks included: the acceleration bounds pass
 ``window_length=n_time`` (a global quadratic fit); the jerk smooths the acceleration with the default

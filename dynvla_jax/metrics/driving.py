@@ -40,7 +40,8 @@ class DrivingMetrics:
   light_applicable: jax.Array  # bool
 
   def to_dict(self) -> dict[str, jax.Array]:
-    return {k: getattr(self, k) for k in ("ade", "fde", "collision_3s", "light_compliance", "light_applicable")}
+    names = ("ade", "fde", "collision_3s", "light_compliance", "light_applicable")
+    return {k: getattr(self, k) for k in names}
 
 
 def displacement_errors(trajectory: jax.Array, ground_truth: jax.Array) -> tuple[jax.Array, jax.Array]:

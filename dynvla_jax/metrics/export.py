@@ -95,8 +95,8 @@ def export_case(prefix: str | Path, scene: schema.Scene, trajectory, ego_state, 
   shift = speed[:, None] * steps[None] * tracking.DT
   heading = states[:, tracking.HEADING]
   corners = np.asarray(aux["corners"], np.float64)
-  ttc_corners = corners[:, None] + (shift[..., None] * np.stack([np.cos(heading), np.sin(heading)], -1)[:, None]
-                                    )[:, :, None]
+  direction = np.stack([np.cos(heading), np.sin(heading)], -1)  # [41, 2]
+  ttc_corners = corners[:, None] + (shift[..., None] * direction[:, None])[:, :, None]  # [41, 4, 4, 2]
   arrays: dict[str, Any] = {
       "plan": np.asarray(trajectory, np.float64), "ego_state": np.asarray(ego_state, np.float64),
       "reference_plan": np.asarray(reference_trajectory, np.float64),
@@ -140,11 +140,13 @@ def export_case(prefix: str | Path, scene: schema.Scene, trajectory, ego_state, 
       "constants": {
           "dt_s": tracking.DT, "num_states": tracking.NUM_STATES,
           "ego_length": geometry.EGO_LENGTH, "ego_width": geometry.EGO_WIDTH,
-          "ego_rear_axle_to_centre": geometry.EGO_REAR_AXLE_TO_CENTER, "ego_wheelbase": geometry.EGO_WHEELBASE,
+          "ego_rear_axle_to_centre": geometry.EGO_REAR_AXLE_TO_CENTER,
+          "ego_wheelbase": geometry.EGO_WHEELBASE,
           "ego_front_length": geometry.EGO_FRONT_LENGTH, "ego_rear_length": geometry.EGO_REAR_LENGTH,
           "ego_stopped_speed": pdm.EGO_STOPPED_SPEED, "track_stopped_speed": pdm.TRACK_STOPPED_SPEED,
           "ttc_stopped_speed": pdm.TTC_STOPPED_SPEED, "ttc_steps": list(pdm.TTC_STEPS),
-          "ahead_deg": pdm.AHEAD_DEG, "behind_deg": pdm.BEHIND_DEG, "static_collision_score": pdm.STATIC_COLLISION_SCORE,
+          "ahead_deg": pdm.AHEAD_DEG, "behind_deg": pdm.BEHIND_DEG,
+          "static_collision_score": pdm.STATIC_COLLISION_SCORE,
           "comfort_bounds": {
               "lon_acceleration": [comfort.MIN_LON_ACCEL, comfort.MAX_LON_ACCEL],
               "lat_acceleration": comfort.MAX_ABS_LAT_ACCEL, "jerk": comfort.MAX_ABS_JERK,
@@ -152,13 +154,15 @@ def export_case(prefix: str | Path, scene: schema.Scene, trajectory, ego_state, 
               "yaw_acceleration": comfort.MAX_ABS_YAW_ACCEL},
       },
       "layout": {
-          "state": list(tracking.STATE_NAMES), "corners": ["front_left", "rear_left", "rear_right", "front_right"],
+          "state": list(tracking.STATE_NAMES),
+          "corners": ["front_left", "rear_left", "rear_right", "front_right"],
           "box": ["cx", "cy", "heading", "length", "width"], "agent_types": list(schema.AGENT_TYPES),
           "light_states": list(schema.LIGHT_STATES), "comfort_checks": list(comfort.COMFORT_NAMES),
           "lane_id": "road * 16 + (0..7 forward lanes | 8..15 oncoming lanes); the junction polygon is "
                      f"lane {roads.JUNCTION_LANE}, off-road {roads.NO_LANE}",
       },
-      "arrays": {k: {"shape": list(np.shape(v)), "dtype": str(np.asarray(v).dtype)} for k, v in arrays.items()},
+      "arrays": {k: {"shape": list(np.shape(v)), "dtype": str(np.asarray(v).dtype)}
+                 for k, v in arrays.items()},
   }
   prefix = Path(prefix)
   prefix.parent.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,8 @@ rear axle. Corners come in NAVSIM's ``BBCoordsIndex`` order: front-left, rear-le
 front-right, so the front bumper is the segment corner 0 -> corner 3. Touching counts as intersecting
 (shapely's ``intersects`` is closed), so every separation test below is strict.
 
-The ego constants are nuPlan's ``get_pacifica_parameters()``; the world imports them from here.
+The ego constants are nuPlan's ``get_pacifica_parameters()`` (``dynvla_jax.world.vehicle`` holds the
+same numbers for the world; tests/metrics/test_metrics_world.py checks that they agree).
 """
 
 from __future__ import annotations
@@ -40,8 +41,8 @@ FRONT_LEFT, REAR_LEFT, REAR_RIGHT, FRONT_RIGHT = range(4)
 __all__ = [
     "EGO_LENGTH", "EGO_WIDTH", "EGO_FRONT_LENGTH", "EGO_REAR_LENGTH", "EGO_WHEELBASE",
     "EGO_REAR_AXLE_TO_CENTER", "EGO_HALF_LENGTH", "EGO_HALF_WIDTH", "FRONT_LEFT", "REAR_LEFT",
-    "REAR_RIGHT", "FRONT_RIGHT", "wrap_angle", "ego_box", "box_corners", "frame_corners", "BoxFrame", "box_frame",
-    "frames_intersect", "boxes_intersect", "segment_intersects_frame", "segment_intersects_box",
+    "REAR_RIGHT", "FRONT_RIGHT", "wrap_angle", "ego_box", "box_corners", "frame_corners", "BoxFrame",
+    "box_frame", "frames_intersect", "boxes_intersect", "segment_intersects_frame", "segment_intersects_box",
     "ahead_behind", "segments_intersect", "heading_to_point", "project_on_polyline",
 ]
 
@@ -161,7 +162,8 @@ def segments_intersect(p0: jax.Array, p1: jax.Array, q0: jax.Array, q1: jax.Arra
   overlaps count only when the orientation tests are exactly zero, which is measure-zero here)."""
 
   def orient(a, b, c):
-    return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+    ab, ac = b - a, c - a
+    return ab[..., 0] * ac[..., 1] - ab[..., 1] * ac[..., 0]
 
   d1, d2 = orient(q0, q1, p0), orient(q0, q1, p1)
   d3, d4 = orient(p0, p1, q0), orient(p0, p1, q1)

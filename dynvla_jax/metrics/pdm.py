@@ -32,9 +32,10 @@ Per simulated state (41, 0.1 s apart, ``tracking.simulate``):
   1 (0 where m = 0).
 - PDMS = NC * DAC * (5 EP + 5 TTC + 2 C) / 12.
 
-Deviations, all forced by the data: no traffic-light objects (NAVSIM ignores them in NC and TTC
-anyway; light compliance is reported beside PDMS by ``driving.py``) and no driving-direction
-compliance (weight 0 in NAVSIM v1's PDMS).
+Differences from NAVSIM, forced by the data: the EP reference is the world expert's plan (NAVSIM:
+the PDM-Closed planner's, both simulated the same way); no traffic-light objects (NAVSIM ignores them in
+NC and TTC anyway; light compliance is reported beside PDMS by ``driving.py``); no driving-direction
+compliance (weight 0 in NAVSIM v1's PDMS); the current steering angle is inferred (``tracking``).
 
 Bad input: a trajectory with a non-finite or absurd (|x|, |y|, |heading| > 1e4) entry, or a non-finite
 ego state, is replaced by standing still before simulation and gets every sub-score 0 and
@@ -156,8 +157,8 @@ def no_at_fault_collision(states: jax.Array, areas: dict[str, Any], scene: schem
   front = geometry.segment_intersects_frame(corners[:, None, geometry.FRONT_LEFT],
                                             corners[:, None, geometry.FRONT_RIGHT], agents)
   ego_stopped = jnp.hypot(states[:, tracking.VX], states[:, tracking.VY]) <= EGO_STOPPED_SPEED
-  _, behind = geometry.ahead_behind(states[:, None, 0], states[:, None, 1], ego.c, ego.s, agents.cx, agents.cy,
-                                    AHEAD_DEG, BEHIND_DEG)
+  _, behind = geometry.ahead_behind(states[:, None, 0], states[:, None, 1], ego.c, ego.s, agents.cx,
+                                    agents.cy, AHEAD_DEG, BEHIND_DEG)
   lateral_fault = (areas["multiple_lanes"] | areas["non_drivable"])[:, None]
   at_fault = ~ego_stopped[:, None] & (track_stopped(scene)[None]
                                       | (~behind & (front | lateral_fault)))
@@ -192,7 +193,8 @@ def time_to_collision(states: jax.Array, areas: dict[str, Any], scene: schema.Sc
   a = hit.shape[-1]
   # NAVSIM loops state-major, then delta; an object is ignored after its first non-infraction hit, so
   # it counts iff its first hit in that order is an infraction.
-  counted_agent = _first_event_counts(hit.reshape(n * steps.size, a), infraction.reshape(n * steps.size, a), 0)
+  flat = lambda x: x.reshape(n * steps.size, a)
+  counted_agent = _first_event_counts(flat(hit), flat(infraction), 0)
   ttc = jnp.where(jnp.any(counted_agent), 0.0, 1.0).astype(jnp.float32)
   return ttc, {"ttc_hit": hit, "ttc_infraction": infraction, "ttc_counted": counted_agent}
 
@@ -346,9 +348,9 @@ def reference_progress(reference_trajectory: jax.Array, ego_state: jax.Array, sc
   batch = tracking.check_shape("reference_trajectory", reference_trajectory, (TRAJ_LEN, 3))
   tracking.check_shape("ego_state", ego_state, (tracking.EGO_STATE_DIM,), batch)
   _check_scene(scene, batch)
-  out = _reference_progress_flat(jnp.reshape(jnp.asarray(reference_trajectory, jnp.float32), (-1, TRAJ_LEN, 3)),
-                                 jnp.reshape(jnp.asarray(ego_state, jnp.float32), (-1, tracking.EGO_STATE_DIM)),
-                                 _flatten(scene, batch))
+  f32 = lambda x, tail: jnp.reshape(jnp.asarray(x, jnp.float32), (-1,) + tail)
+  out = _reference_progress_flat(f32(reference_trajectory, (TRAJ_LEN, 3)),
+                                 f32(ego_state, (tracking.EGO_STATE_DIM,)), _flatten(scene, batch))
   return jnp.reshape(out, batch)
 
 
@@ -367,8 +369,9 @@ def score_states(states: jax.Array, scene: schema.Scene, reference_progress: jax
   batch = tracking.check_shape("states", states, (tracking.NUM_STATES, tracking.STATE_DIM))
   _check_scene(scene, batch)
   tracking.check_shape("reference_progress", reference_progress, (), batch)
-  flat = _score_states_flat(jnp.reshape(jnp.asarray(states, jnp.float32), (-1,) + states.shape[len(batch):]),
-                            _flatten(scene, batch), jnp.reshape(jnp.asarray(reference_progress, jnp.float32), (-1,)))
+  f32 = lambda x, tail: jnp.reshape(jnp.asarray(x, jnp.float32), (-1,) + tail)
+  flat = _score_states_flat(f32(states, (tracking.NUM_STATES, tracking.STATE_DIM)), _flatten(scene, batch),
+                            f32(reference_progress, ()))
   return _unflatten(flat, batch)
 
 
@@ -415,6 +418,6 @@ def pdm_score_group(trajectories: jax.Array, ego_state: jax.Array, scene: schema
   tracking.check_shape("ego_state", ego_state, (tracking.EGO_STATE_DIM,), (b,))
   tracking.check_shape("reference_trajectory", reference_trajectory, (TRAJ_LEN, 3), (b,))
   _check_scene(scene, (b,))
-  result, states = _pdm_score_group_flat(jnp.asarray(trajectories, jnp.float32), jnp.asarray(ego_state, jnp.float32),
-                                         scene, jnp.asarray(reference_trajectory, jnp.float32))
+  f32 = lambda x: jnp.asarray(x, jnp.float32)
+  result, states = _pdm_score_group_flat(f32(trajectories), f32(ego_state), scene, f32(reference_trajectory))
   return (result, states) if return_states else result

@@ -50,8 +50,8 @@ def road_map(*, lanes_fwd: int = 3, lanes_back: int = 1, ego_lane: int = 1, lane
   stop = np.zeros((2, 2), np.float32)
   if stop_line_x is not None:
     s = np.float32(behind + stop_line_x)
-    a = np.asarray(roads.frenet_to_xy(start, np.float32(curvature), s, np.float32(-lanes_fwd * lane_width)))[:2]
-    b = np.asarray(roads.frenet_to_xy(start, np.float32(curvature), s, np.float32(0.0)))[:2]
+    edge = lambda d: np.asarray(roads.frenet_to_xy(start, np.float32(curvature), s, np.float32(d)))[:2]
+    a, b = edge(-lanes_fwd * lane_width), edge(0.0)
     stop = np.stack([a, b]).astype(np.float32)
   road = roads.RoadMap(
       pose=np.stack([start, np.zeros(3, np.float32)]),

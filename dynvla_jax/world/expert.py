@@ -9,7 +9,7 @@ area, progress relative to the best proposal, and a time-to-collision check, wei
 Score weights them. Its driving is the ego log; its future is the ground-truth trajectory.
 
 Privileges, as PDM-Closed's are in simulation: the expert reads the agents' logged future. It looks
-up to 1.5 s ahead for anyone entering its corridor (a pedestrian stepping onto the zebra, a car
+up to 2 s ahead for anyone entering its corridor (a pedestrian stepping onto the zebra, a car
 cutting in after signalling) and treats the stop line as a stopped leader on red, and on yellow when
 it can still stop at IDM's comfortable deceleration. Speed is capped ahead of curves so lateral
 acceleration and yaw rate stay comfortable, and the acceleration's rate of change is limited.
@@ -21,11 +21,12 @@ from flax import struct
 import jax
 import jax.numpy as jnp
 
+from dynvla_jax.metrics import pdm
 from dynvla_jax.world import agents as agents_lib
-from dynvla_jax.world import boxes
 from dynvla_jax.world import roads
 from dynvla_jax.world import route as route_lib
-from dynvla_jax.world.vehicle import EGO_FRONT_LENGTH, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
+from dynvla_jax.world import schema
+from dynvla_jax.world.vehicle import EGO_FRONT_LENGTH, EGO_WHEELBASE, EGO_WIDTH
 
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 IDM_ACCEL = 1.5  # m/s^2 (PDM-Closed)
@@ -38,7 +39,7 @@ EMERGENCY_JERK = 15.0  # m/s^3, when IDM asks for more than the comfortable dece
 LATERAL_ACCEL = 2.5  # m/s^2 curve speed cap
 YAW_RATE = 0.75  # rad/s curve speed cap
 CURVE_DECEL = 2.0  # m/s^2 used to slow down ahead of curves
-LOOKAHEAD_STEPS = (0, 5, 10, 15)  # states ahead (0.1 s each) scanned for agents entering the corridor
+LOOKAHEAD_STEPS = (0, 5, 10, 15, 20)  # states ahead (0.1 s each) scanned for agents entering the corridor
 CORRIDOR_MARGIN = 0.3  # m added to half widths for the corridor test
 LANE_CHANGE_PENALTY = 0.12  # score handicap of a lane change, so the expert keeps its lane on ties
 SCORE_STEPS = 40  # the 4 s the PDM Score evaluates
@@ -157,40 +158,32 @@ def _rollout(route, profiles, proj, valid, light, stop_u, offset, lc_length, v_d
   return u, v, a, jnp.stack([pose[:, 0], pose[:, 1], heading], -1), o
 
 
-def _score(pose, speed, u, agent_box, agent_valid, road, allowed, offset):
-  """The expert's own PDM-style ranking of one proposal over SCORE_STEPS + 1 states."""
+def _states(pose: jax.Array, speed: jax.Array, accel: jax.Array) -> jax.Array:
+  """NAVSIM-layout states [SCORE_STEPS + 1, 11] (tracking.STATE_NAMES) of one proposal, so that the
+  PDM scorer ranks it exactly as it will score the ground truth. Like the bicycle model, the
+  rear-axle velocity and acceleration are longitudinal (vy = ay = 0)."""
   n = SCORE_STEPS + 1
-  pose, speed, u = pose[:n], speed[:n], u[:n]
-  ego = boxes.from_rear_axle(pose, EGO_LENGTH, EGO_WIDTH, EGO_REAR_AXLE_TO_CENTER)  # [n, 5]
-  hit = boxes.overlap(ego[:, None], agent_box[:n]) & agent_valid[:n]  # [n, A]
-  to_agent = agent_box[:n, :, :2] - pose[:, None, :2]
-  angle = jnp.abs(roads.wrap_angle(jnp.arctan2(to_agent[..., 1], to_agent[..., 0]) - pose[:, None, 2]))
-  at_fault = hit & (angle < jnp.deg2rad(150.0)) & (speed[:, None] > 0.05)
-  nc = 1.0 - jnp.any(at_fault).astype(jnp.float32)
-  dac = jnp.all(roads.drivable(road, boxes.corners(ego))).astype(jnp.float32)
-  ttc_bad = jnp.zeros((), bool)
-  for dk in (3, 6, 9):
-    ahead_box = ego.at[:, 0].add(speed * dk * 0.1 * jnp.cos(pose[:, 2]))
-    ahead_box = ahead_box.at[:, 1].add(speed * dk * 0.1 * jnp.sin(pose[:, 2]))
-    kk = jnp.minimum(jnp.arange(n) + dk, agent_box.shape[0] - 1)
-    future = agent_box[kk]
-    hit_f = boxes.overlap(ahead_box[:, None], future) & agent_valid[kk] & (angle < jnp.deg2rad(30.0))
-    ttc_bad = ttc_bad | jnp.any(hit_f & (speed[:, None] > 5e-3))
-  ttc = 1.0 - ttc_bad.astype(jnp.float32)
-  first_hit = jnp.argmax(jnp.any(at_fault, axis=1))
-  survive = jnp.where(nc > 0, n, first_hit).astype(jnp.float32) / n
-  return nc * dac * allowed, ttc, u[-1] - u[0], survive
+  pose, speed, accel = pose[:n], speed[:n], accel[:n]
+  yaw_rate = roads.wrap_angle(jnp.diff(pose[:, 2], append=pose[-1:, 2])) / 0.1
+  yaw_rate = yaw_rate.at[-1].set(yaw_rate[-2])
+  yaw_acc = jnp.diff(yaw_rate, append=yaw_rate[-1:]) / 0.1
+  steer = jnp.arctan(EGO_WHEELBASE * yaw_rate / jnp.maximum(speed, 0.5))
+  steer_rate = jnp.diff(steer, append=steer[-1:]) / 0.1
+  z = jnp.zeros_like(speed)
+  return jnp.stack([pose[:, 0], pose[:, 1], pose[:, 2], speed, z, accel, z, steer, steer_rate, yaw_rate,
+                    yaw_acc], -1)
 
 
 def drive(route, road, log: agents_lib.AgentLog, agent_length, agent_width, light, stop_u, speed_limit,
-          u0, v0, lane_change_left, lane_change_right, lane_width, history_steps: int, future_steps: int
-          ) -> tuple[EgoLog, jax.Array]:
-  """The ego log over history_steps + future_steps + 1 states, and the chosen proposal's index."""
+          u0, v0, lane_change_left, lane_change_right, lane_width, history_steps: int, future_steps: int,
+          scene: schema.Scene) -> tuple[EgoLog, jax.Array]:
+  """The ego log over history_steps + future_steps + 1 states, and the chosen proposal's index.
+
+  ``scene`` is the scoring view of the same world from t on (world frame), for the PDM scorer.
+  """
   proj = _project_agents(route, log, agent_length, agent_width)
   profiles = speed_cap_profile(route)
   valid = log.valid
-  agent_box = jnp.stack([log.x, log.y, log.heading, jnp.broadcast_to(agent_length, log.x.shape),
-                         jnp.broadcast_to(agent_width, log.x.shape)], axis=-1)
   # History: the ego cruises along its lane at its initial speed (reacting to its leader).
   hu, hv, ha, hpose, _ = _rollout(route, profiles, proj, valid, light, stop_u, 0.0, 1.0, v0, u0, v0, 0.0, 0,
                                   history_steps)
@@ -208,15 +201,16 @@ def drive(route, road, log: agents_lib.AgentLog, agent_length, agent_width, ligh
                     history_steps, future_steps)
 
   pu, pv, pa, ppose, _ = jax.vmap(one)(frac_g, off_g)
-  fut_box = agent_box[history_steps:]
-  fut_valid = valid[history_steps:]
-  safe, ttc, progress, survive = jax.vmap(_score, in_axes=(0, 0, 0, None, None, None, 0, 0))(
-      ppose, pv, pu, fut_box, fut_valid, road, allowed_g, off_g)
-  best = jnp.max(jnp.where(safe > 0, progress, 0.0))
-  ep = jnp.where(best > 5.0, jnp.clip(progress / jnp.maximum(best, 1e-6), 0.0, 1.0), 1.0)
-  score = safe * (5 * ep + 5 * ttc + 2) / 12 - LANE_CHANGE_PENALTY * (off_g != 0)
+  # Rank the proposals with the PDM Score itself (as PDM-Closed does), EP relative to the best one.
+  states = jax.vmap(_states)(ppose, pv, pa)
+  results = jax.vmap(lambda st: pdm.score_states_one(st, scene, jnp.float32(0.0))[0])(states)
+  safe = results.nc * results.dac * allowed_g
+  p = results.progress * safe
+  best = jnp.max(p)
+  ep = jnp.where(best > 5.0, p / jnp.maximum(best, 1e-6), 1.0)
+  score = safe * (5 * ep + 5 * results.ttc + 2 * results.comfort) / 12 - LANE_CHANGE_PENALTY * (off_g != 0)
   # Nothing safe: keep the proposal that stays collision-free longest, preferring slower ones.
-  fallback = survive - 0.01 * frac_g + 0.5 * allowed_g
+  fallback = results.nc + 0.5 * results.dac + allowed_g - 0.01 * frac_g
   choice = jnp.where(jnp.any(safe > 0), jnp.argmax(score), jnp.argmax(fallback))
   fu, fv, fa, fpose = pu[choice], pv[choice], pa[choice], ppose[choice]
   pose = jnp.concatenate([hpose[:-1], fpose], axis=0)

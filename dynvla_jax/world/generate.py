@@ -57,11 +57,40 @@ def _objects(sc: scenario.Scenario, log: agents.AgentLog, steps: jax.Array, nf_w
   return obj, kind, color, brake, signal
 
 
+def world_scene(sc: scenario.Scenario, log: agents.AgentLog, light: jax.Array, start: int, steps: int,
+                route_points: int) -> schema.Scene:
+  """The scoring view (``schema.Scene``) of states start .. start + steps - 1, in the world frame."""
+  sl = slice(start, start + steps)
+  shp = log.x[sl].shape
+  box = jnp.stack([log.x[sl], log.y[sl], log.heading[sl], jnp.broadcast_to(sc.plan.length, shp),
+                   jnp.broadcast_to(sc.plan.width, shp)], -1)
+  valid = log.valid[sl]
+  box = jnp.where(valid[..., None], box, jnp.array([_FAR, _FAR, 0.0, 0.0, 0.0]))
+  ridx = np.round(np.linspace(0, route_lib.ROUTE_DENSE - 1, route_points)).astype(np.int32)
+  return schema.Scene(
+      agent_box=box, agent_vel=jnp.stack([log.vx[sl], log.vy[sl]], -1), agent_valid=valid,
+      agent_type=sc.plan.kind.astype(jnp.int32), agent_brake=log.brake[sl], agent_signal=log.signal[sl],
+      road=sc.road, route=sc.route[ridx], light=light[sl], ego_speed_limit=sc.speed_limit.astype(jnp.float32))
+
+
+def scene_in_frame(scene: schema.Scene, origin: jax.Array) -> schema.Scene:
+  """``scene`` expressed in the frame of ``origin`` = (x, y, heading)."""
+  c, s = jnp.cos(origin[2]), jnp.sin(origin[2])
+  vx, vy = scene.agent_vel[..., 0], scene.agent_vel[..., 1]
+  box = boxes.transform_boxes(scene.agent_box, origin)
+  box = jnp.where(scene.agent_valid[..., None], box, jnp.array([_FAR, _FAR, 0.0, 0.0, 0.0]))
+  return scene.replace(agent_box=box.astype(jnp.float32),
+                       agent_vel=jnp.stack([c * vx + s * vy, -s * vx + c * vy], -1).astype(jnp.float32),
+                       road=roads.transform(scene.road, origin),
+                       route=_relative(origin, scene.route).astype(jnp.float32))
+
+
 def generate_scene(key: jax.Array, family: jax.Array, cfg: wconfig.WorldConfig) -> schema.Sample:
   """One sample (no batch axis). ``family`` indexes ``config.FAMILIES``."""
   dt = wconfig.SIM_DT
   hist, fut = cfg.history_steps, cfg.future_steps
   n = hist + fut + 1
+  T = cfg.scene_steps
   t0 = -hist * dt
   sc = scenario.sample(key, family, cfg)
   times = t0 + dt * jnp.arange(n, dtype=jnp.float32)
@@ -69,7 +98,7 @@ def generate_scene(key: jax.Array, family: jax.Array, cfg: wconfig.WorldConfig) 
   log = agents.simulate(sc.plan, sc.road, sc.stop_s, light, t0, dt, n)
   ego, _ = expert.drive(sc.route, sc.road, log, sc.plan.length, sc.plan.width, light, sc.stop_u,
                         sc.speed_limit, sc.ego_u0, sc.ego_v0, sc.lane_change_left, sc.lane_change_right,
-                        sc.road.lane_width[0], hist, fut)
+                        sc.road.lane_width[0], hist, fut, world_scene(sc, log, light, hist, T, cfg.route_points))
   pose = jnp.stack([ego.x, ego.y, ego.heading], -1)  # [n, 3]
   # Second pass: the agents react to the planned ego (followers slow down behind it). The expert's
   # plan stays valid: only road users that have the ego ahead of them change their motion.
@@ -99,24 +128,7 @@ def generate_scene(key: jax.Array, family: jax.Array, cfg: wconfig.WorldConfig) 
   trajectory = _relative(origin, pose[traj_steps])
   v, a, yr = ego.speed[hist], ego.accel[hist], ego.yaw_rate[hist]
   ego_state = jnp.stack([v, 0.0, a, v * yr, yr]).astype(jnp.float32)
-
-  # Scene for the PDM score: t .. t + 5 s.
-  T = cfg.scene_steps
-  sl = slice(hist, hist + T)
-  box_t = boxes.transform_boxes(agent_box_w[sl], origin)
-  c, s = jnp.cos(origin[2]), jnp.sin(origin[2])
-  vx, vy = log.vx[sl], log.vy[sl]
-  vel_t = jnp.stack([c * vx + s * vy, -s * vx + c * vy], -1)
-  valid_t = log.valid[sl]
-  box_t = jnp.where(valid_t[..., None], box_t, jnp.array([_FAR, _FAR, 0.0, 0.0, 0.0]))
-  dense = sc.route
-  ridx = np.round(np.linspace(0, route_lib.ROUTE_DENSE - 1, cfg.route_points)).astype(np.int32)
-  route_t = _relative(origin, dense[ridx])
-  scene = schema.Scene(
-      agent_box=box_t.astype(jnp.float32), agent_vel=vel_t.astype(jnp.float32), agent_valid=valid_t,
-      agent_type=sc.plan.kind.astype(jnp.int32), agent_brake=log.brake[sl], agent_signal=log.signal[sl],
-      road=roads.transform(sc.road, origin), route=route_t.astype(jnp.float32), light=light[sl],
-      ego_speed_limit=sc.speed_limit.astype(jnp.float32))
+  scene = scene_in_frame(world_scene(sc, log, light, hist, T, cfg.route_points), origin)
   instr = text.instruction(sc.command, sc.speed_limit, sc.road.has_junction)
   return schema.Sample(images=images, bev=bev, ego_motion=ego_motion.astype(jnp.float32),
                        ego_state=ego_state, command=sc.command, instruction=instr,

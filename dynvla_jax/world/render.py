@@ -53,6 +53,173 @@ SIGNAL_BAND = 0.5  # m height of each of the signal head's three lamp bands
 SIGNAL_BOTTOM = 5.0  # m
 
 
+# Ground materials: one palette gather per pixel instead of many 3-channel selects.
+(M_GRASS, M_ASPHALT, M_PAVEMENT, M_KERB, M_PARKING, M_STALL) = range(6)
+GROUND_PALETTE = jnp.stack([GRASS, ASPHALT, PAVEMENT, KERB, PARKING, WHITE * 0.8])
+GROUND_TEXTURE = jnp.array([0.15, 0.06, 0.05, 0.0, 0.05, 0.0])  # texture amplitude per material
+
+
+def ground_colour(road: roads.RoadMap, x, y, footprint):
+  """Colour [..., 3] of ground points; ``footprint`` is the metres a pixel covers there."""
+  pts = jnp.stack([x, y], -1)
+  s, d = roads.road_frenet(road, pts)  # [R, ...]
+  on = roads.on_roads(road, s, d)
+  in_j = roads.in_junction(road, pts)
+  shape = (-1,) + (1,) * x.ndim
+  w = road.lane_width.reshape(shape)
+  nf = road.lanes_fwd.reshape(shape).astype(jnp.float32)
+  nb = road.lanes_back.reshape(shape).astype(jnp.float32)
+  along = (s >= 0) & (s <= road.length.reshape(shape)) & road.valid.reshape(shape)
+  # Distance beyond the carriageway edge on either side (kerbs, pavements).
+  beyond = jnp.maximum(-nf * w - d, d - nb * w)
+  kerb = jnp.any(along & (beyond > 0) & (beyond <= 0.25), 0)
+  pave = jnp.any(along & (beyond > 0.25) & (beyond <= 3.0), 0)
+  carriage = jnp.any(on, axis=0) | in_j
+  in_park = road.has_parking & roads.in_rectangle(road.parking, pts)
+  stall = jnp.abs(jnp.mod(x - road.parking[0], 2.6) - 1.3) > 1.3 - jnp.maximum(0.06, 0.5 * footprint)
+  mat = jnp.where(carriage, M_ASPHALT, jnp.where(kerb, M_KERB, jnp.where(pave, M_PAVEMENT, M_GRASS)))
+  mat = jnp.where(in_park & ~carriage, jnp.where(stall, M_STALL, M_PARKING), mat)
+  tex = _texture(x, y, 1.0)
+  col = _palette(mat, GROUND_PALETTE) * (1.0 + _select(mat, GROUND_TEXTURE) * tex)[..., None]
+  # Markings, at least ~a pixel wide so they do not alias away, blended by their pixel coverage.
+  line_half = jnp.maximum(0.08, 0.6 * footprint)[None]
+  centre = on & (jnp.abs(d) < line_half + 0.08)
+  k = jnp.round(d / w)  # nearest lane boundary index (negative: forward side)
+  divider = on & (jnp.abs(d - k * w) < line_half) & (k != 0) & (k > -nf) & (k < nb) & (jnp.mod(s, 9.0) < 3.0)
+  edge = on & ((jnp.abs(d + nf * w - 0.25) < line_half) | (jnp.abs(d - nb * w + 0.25) < line_half))
+  white = jnp.any(divider | edge, axis=0) & ~in_j
+  yellow = jnp.any(centre, axis=0) & ~in_j
+  sl = road.stop_line
+  stop = (road.has_stop_line & (jnp.abs(x - sl[0, 0]) < jnp.maximum(0.25, 0.6 * footprint))
+          & (y <= sl[0, 1]) & (y >= sl[1, 1]))
+  zebra = (road.has_crosswalk & roads.in_rectangle(road.crosswalk, pts)
+           & (jnp.mod(y - road.crosswalk[1], 1.2) < 0.6))
+  paint = jnp.where(yellow, 2, jnp.where(white | stop | zebra, 1, 0))
+  alpha = jnp.where(paint > 0, jnp.clip(0.2 / jnp.maximum(footprint, 1e-3), 0.35, 1.0), 0.0)[..., None]
+  paint_col = jnp.where((paint == 2)[..., None], YELLOW, WHITE)
+  return alpha * paint_col + (1.0 - alpha) * col
+
+
+VISIBLE_OBJECTS = 6  # boxes ray-traced per frame: the nearest ones in front of the camera
+
+
+def _slab(origin, dx, dy, dz, inv_dz, box):
+  """Slab test of rays against one box (or per-ray boxes): entry distance, exit distance, entry face
+  axis and sign, and the ray's local frame (for the hit point)."""
+  cx, cy, hdg, ln, wd, z0, z1 = box
+  c, s = jnp.cos(hdg), jnp.sin(hdg)
+  ox, oy = origin[0] - cx, origin[1] - cy
+  lox, loy, loz = c * ox + s * oy, -s * ox + c * oy, origin[2]
+  ldx = c * dx + s * dy
+  ldy = -s * dx + c * dy
+  inv_x = 1.0 / jnp.where(jnp.abs(ldx) < 1e-9, 1e-9, ldx)
+  inv_y = 1.0 / jnp.where(jnp.abs(ldy) < 1e-9, 1e-9, ldy)
+  tx1, tx2 = (-0.5 * ln - lox) * inv_x, (0.5 * ln - lox) * inv_x
+  ty1, ty2 = (-0.5 * wd - loy) * inv_y, (0.5 * wd - loy) * inv_y
+  tz1, tz2 = (z0 - loz) * inv_dz, (z1 - loz) * inv_dz
+  txn, tyn, tzn = jnp.minimum(tx1, tx2), jnp.minimum(ty1, ty2), jnp.minimum(tz1, tz2)
+  tmin = jnp.maximum(jnp.maximum(txn, tyn), tzn)
+  tmax = jnp.minimum(jnp.minimum(jnp.maximum(tx1, tx2), jnp.maximum(ty1, ty2)), jnp.maximum(tz1, tz2))
+  return tmin, tmax, (txn, tyn, tx1 < tx2, ty1 < ty2, tz1 < tz2), (lox, loy, loz, ldx, ldy)
+
+
+def _select(index: jax.Array, table: jax.Array) -> jax.Array:
+  """table[index] for an int array ``index`` and a short 1-D ``table``, as a chain of selects."""
+  out = jnp.full(index.shape, table[0])
+  for k in range(1, table.shape[0]):
+    out = jnp.where(index == k, table[k], out)
+  return out
+
+
+def _palette(index: jax.Array, palette: jax.Array) -> jax.Array:
+  """palette[index] -> [..., 3] colours via selects."""
+  return jnp.stack([_select(index, palette[:, c]) for c in range(3)], -1)
+
+
+def _box_hits(origin, dirs, obj):
+  """Nearest hit of every ray among the object boxes ``obj`` [7, K].
+
+  Returns, per ray, the hit distance (inf: none), the index of the box hit, the entry face's axis
+  (0 x, 1 y, 2 z, in the box frame) and sign, and the hit point in the box frame. The loop over boxes
+  keeps only a running minimum (distance and index) at image size, which XLA fuses well on CPU; the
+  face and hit point are recomputed once for the winning box.
+  """
+  dx, dy, dz = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+  inv_dz = 1.0 / jnp.where(jnp.abs(dz) < 1e-9, 1e-9, dz)
+  best_t = jnp.full(dx.shape, jnp.inf)
+  best_k = jnp.zeros(dx.shape, jnp.int32)
+  for k in range(obj.shape[1]):
+    tmin, tmax, _, _ = _slab(origin, dx, dy, dz, inv_dz, [obj[i, k] for i in range(7)])
+    closer = (tmax >= tmin) & (tmin > 0.0) & (tmin < best_t)
+    best_t = jnp.where(closer, tmin, best_t)
+    best_k = jnp.where(closer, k, best_k)
+  # Per-ray parameters of the winning box by one-hot selection (cheaper than a gather on CPU).
+  params = [_select(best_k, obj[i]) for i in range(7)]
+  tmin, _, (txn, tyn, lx, ly, lz), (lox, loy, loz, ldx, ldy) = _slab(origin, dx, dy, dz, inv_dz, params)
+  axis = jnp.where(tmin == txn, 0, jnp.where(tmin == tyn, 1, 2))
+  sign = jnp.where(axis == 0, jnp.where(lx, -1.0, 1.0), jnp.where(axis == 1, jnp.where(ly, -1.0, 1.0),
+                                                                 jnp.where(lz, -1.0, 1.0)))
+  local = jnp.stack([lox + tmin * ldx, loy + tmin * ldy, loz + tmin * dz], -1)
+  return best_t, best_k, axis, sign, local
+
+
+def _visible(obj: jax.Array, origin: jax.Array, heading: jax.Array, n: int) -> jax.Array:
+  """Indices [n] of the boxes nearest to the camera among those not behind it."""
+  c, s = jnp.cos(heading), jnp.sin(heading)
+  rx, ry = obj[0] - origin[0], obj[1] - origin[1]
+  fwd = c * rx + s * ry
+  reach = 0.5 * jnp.maximum(obj[3], obj[4])
+  dist = jnp.sqrt(rx * rx + ry * ry)
+  key = jnp.where(fwd + reach > 0.0, dist, 1e6 + dist)
+  return jnp.argsort(key)[:n]
+
+
+# Object materials: an index into one palette per pixel.
+OBJECT_PALETTE = jnp.concatenate([
+    VEHICLE_PALETTE,  # 0..7
+    CLOTHES,  # 8..15
+    jnp.stack([GLASS, BRAKE_ON, BRAKE_OFF, INDICATOR_ON, INDICATOR_OFF, jnp.array([0.95, 0.95, 0.85]),
+               jnp.array([0.15, 0.17, 0.30]), jnp.array([0.85, 0.68, 0.55]), CONE, WHITE, POLE]),  # 16..26
+    LAMP_ON, LAMP_OFF[None],  # 27..29 red, yellow, green; 30 off
+])
+(O_GLASS, O_BRAKE_ON, O_BRAKE_OFF, O_IND_ON, O_IND_OFF, O_HEADLAMP, O_LEGS, O_SKIN, O_CONE, O_WHITE,
+ O_POLE) = range(16, 27)
+O_LAMP, O_LAMP_OFF = 27, 30
+
+
+def _object_colour(kind, color, brake, signal, light_state, axis, sign, local, size):
+  """Colour of the hit point on one object face (all args already gathered for the hit object)."""
+  wd, z1 = size[..., 1], size[..., 2]
+  ly, lz = local[..., 1], local[..., 2]
+  zf = lz / jnp.maximum(z1, 1e-3)
+  shade = jnp.where(axis == 2, 1.0, jnp.where(axis == 0, 0.82, 0.66))
+  end_face = axis == 0
+  rear = end_face & (sign < 0)
+  lamp_band = end_face & (zf > 0.42) & (zf < 0.58)
+  yf = ly / jnp.maximum(0.5 * wd, 1e-3)  # -1 right edge .. +1 left edge (box frame, both end faces)
+  outer = jnp.abs(yf) > 0.72
+  inner = (jnp.abs(yf) > 0.38) & ~outer
+  ind_on = jnp.where(yf > 0, (signal == 1) | (signal == 3), (signal == 2) | (signal == 3))
+  vehicle = jnp.where((zf > 0.62) & (zf < 0.93) & (axis != 2), O_GLASS, color % 8)
+  vehicle = jnp.where(lamp_band & inner, jnp.where(rear, jnp.where(brake, O_BRAKE_ON, O_BRAKE_OFF), O_HEADLAMP),
+                      vehicle)
+  vehicle = jnp.where(lamp_band & outer, jnp.where(ind_on, O_IND_ON, O_IND_OFF), vehicle)
+  lit_lamp = lamp_band & (inner | outer)
+  person = jnp.where(zf < 0.48, O_LEGS, jnp.where(zf < 0.86, 8 + color % 8, O_SKIN))
+  cone = jnp.where((zf > 0.5) & (zf < 0.7), O_WHITE, O_CONE)
+  band = jnp.floor((lz - SIGNAL_BOTTOM) / SIGNAL_BAND).astype(jnp.int32)  # 0 green, 1 yellow, 2 red
+  lamp = 2 - jnp.clip(band, 0, 2)  # 0 red, 1 yellow, 2 green
+  lit = (((light_state == 3) & (lamp == 0)) | ((light_state == 2) & (lamp == 1))
+         | ((light_state == 1) & (lamp == 2))) & end_face & (sign > 0)
+  signal_mat = jnp.where(lit, O_LAMP + lamp, O_LAMP_OFF)
+  mat = jnp.where(kind == schema.VEHICLE, vehicle, cone)
+  mat = jnp.where((kind == schema.PEDESTRIAN) | (kind == schema.CYCLIST), person, mat)
+  mat = jnp.where(kind == KIND_POLE, O_POLE, mat)
+  mat = jnp.where(kind == KIND_SIGNAL, signal_mat, mat)
+  emissive = ((kind == schema.VEHICLE) & lit_lamp) | ((kind == KIND_SIGNAL) & lit)
+  return OBJECT_PALETTE[mat] * jnp.where(emissive, 1.0, shade)[..., None]
+
+
 def horizon_row(cfg: wconfig.WorldConfig) -> int:
   """First image row with any ray pointing at the ground (rows above it see only sky and objects)."""
   down = np.any(camera_rays(cfg)[..., 2] < -1e-4, axis=1)
@@ -78,154 +245,6 @@ def _texture(x, y, scale):
   a = jnp.abs(jnp.mod(0.93 * scale * x + 0.37 * scale * y, 1.0) - 0.5)
   b = jnp.abs(jnp.mod(0.61 * scale * y - 0.29 * scale * x + 0.5 * a, 1.0) - 0.5)
   return 4.0 * (a * b) * 4.0 - 1.0
-
-
-def ground_colour(road: roads.RoadMap, x, y, footprint):
-  """Colour [..., 3] of ground points; ``footprint`` is the metres a pixel covers there."""
-  pts = jnp.stack([x, y], -1)
-  s, d = roads.road_frenet(road, pts)  # [R, ...]
-  on = roads.on_roads(road, s, d)
-  in_j = roads.in_junction(road, pts)
-  shape = (-1,) + (1,) * x.ndim
-  w = road.lane_width.reshape(shape)
-  nf = road.lanes_fwd.reshape(shape).astype(jnp.float32)
-  nb = road.lanes_back.reshape(shape).astype(jnp.float32)
-  length = road.length.reshape(shape)
-  valid = road.valid.reshape(shape)
-  along = (s >= 0) & (s <= length) & valid
-  # Distance beyond the carriageway edge on each side (for kerbs / pavements).
-  beyond = jnp.maximum(-nf * w - d, d - nb * w)
-  kerb = along & (beyond > 0) & (beyond <= 0.25)
-  pave = along & (beyond > 0.25) & (beyond <= 3.0)
-  line_half = jnp.maximum(0.08, 0.6 * footprint)[None]
-  alpha = jnp.clip(0.2 / jnp.maximum(footprint, 1e-3), 0.35, 1.0)
-  centre = on & (jnp.abs(d) < line_half + 0.08)
-  k = jnp.round(d / w)  # nearest lane boundary index (negative: forward side)
-  divider = on & (jnp.abs(d - k * w) < line_half) & (k != 0) & (k > -nf) & (k < nb)
-  dashed = divider & (jnp.mod(s, 9.0) < 3.0)
-  edge = on & ((jnp.abs(d + nf * w - 0.25) < line_half) | (jnp.abs(d - nb * w + 0.25) < line_half))
-  white_any = jnp.any((dashed | edge) & ~in_j[None], axis=0)
-  yellow_any = jnp.any(centre & ~in_j[None], axis=0)
-  carriage = jnp.any(on, axis=0) | in_j
-  tex = _texture(x, y, 1.0)
-  col = jnp.where(carriage[..., None], ASPHALT * (1 + 0.06 * tex[..., None]), GRASS * (1 + 0.15 * tex[..., None]))
-  col = jnp.where((jnp.any(pave, 0) & ~carriage)[..., None], PAVEMENT * (1 + 0.05 * tex[..., None]), col)
-  col = jnp.where((jnp.any(kerb, 0) & ~carriage)[..., None], KERB, col)
-  in_park = road.has_parking & roads.in_rectangle(road.parking, pts)
-  stall = jnp.abs(jnp.mod(x - road.parking[0], 2.6) - 1.3) > 1.3 - jnp.maximum(0.06, 0.5 * footprint)
-  park_col = jnp.where(stall[..., None], WHITE * 0.8, PARKING * (1 + 0.05 * tex[..., None]))
-  col = jnp.where((in_park & ~carriage)[..., None], park_col, col)
-  a = alpha[..., None]
-  col = jnp.where(white_any[..., None], a * WHITE + (1 - a) * col, col)
-  col = jnp.where(yellow_any[..., None], a * YELLOW + (1 - a) * col, col)
-  # Stop line and zebra crossing.
-  sl = road.stop_line
-  stop = (road.has_stop_line & (jnp.abs(x - sl[0, 0]) < jnp.maximum(0.25, 0.6 * footprint))
-          & (y <= sl[0, 1]) & (y >= sl[1, 1]))
-  zebra = (road.has_crosswalk & roads.in_rectangle(road.crosswalk, pts)
-           & (jnp.mod(y - road.crosswalk[1], 1.2) < 0.6))
-  col = jnp.where((stop | zebra)[..., None], a * WHITE + (1 - a) * col, col)
-  return col
-
-
-VISIBLE_OBJECTS = 8  # boxes ray-traced per frame: the nearest ones in front of the camera
-
-
-def _box_hits(origin, dirs, obj):
-  """Nearest hit of every ray among the object boxes (slab test, one box at a time).
-
-  Returns, per ray, the hit distance (inf: none), the index of the box hit, the entry face's axis
-  (0 x, 1 y, 2 z, in the box frame) and sign, and the hit point in the box frame. Looping over boxes
-  with a running minimum keeps every intermediate at image size, which XLA fuses well on CPU.
-  """
-  dx, dy, dz = dirs[..., 0], dirs[..., 1], dirs[..., 2]
-  inv_dz = 1.0 / jnp.where(jnp.abs(dz) < 1e-9, 1e-9, dz)
-  shape = dx.shape
-  best_t = jnp.full(shape, jnp.inf)
-  best_k = jnp.zeros(shape, jnp.int32)
-  best_axis = jnp.zeros(shape, jnp.int32)
-  best_sign = jnp.zeros(shape)
-  best_local = jnp.zeros(shape + (3,))
-  for k in range(obj.shape[1]):
-    cx, cy, hdg, ln, wd, z0, z1 = (obj[i, k] for i in range(7))
-    c, s = jnp.cos(hdg), jnp.sin(hdg)
-    ox, oy = origin[0] - cx, origin[1] - cy
-    lox, loy, loz = c * ox + s * oy, -s * ox + c * oy, origin[2]
-    ldx = c * dx + s * dy
-    ldy = -s * dx + c * dy
-    inv_x = 1.0 / jnp.where(jnp.abs(ldx) < 1e-9, 1e-9, ldx)
-    inv_y = 1.0 / jnp.where(jnp.abs(ldy) < 1e-9, 1e-9, ldy)
-    tx1, tx2 = (-0.5 * ln - lox) * inv_x, (0.5 * ln - lox) * inv_x
-    ty1, ty2 = (-0.5 * wd - loy) * inv_y, (0.5 * wd - loy) * inv_y
-    tz1, tz2 = (z0 - loz) * inv_dz, (z1 - loz) * inv_dz
-    txn, tyn, tzn = jnp.minimum(tx1, tx2), jnp.minimum(ty1, ty2), jnp.minimum(tz1, tz2)
-    tmin = jnp.maximum(jnp.maximum(txn, tyn), tzn)
-    tmax = jnp.minimum(jnp.minimum(jnp.maximum(tx1, tx2), jnp.maximum(ty1, ty2)), jnp.maximum(tz1, tz2))
-    closer = (tmax >= tmin) & (tmin > 0.0) & (tmin < best_t)
-    axis = jnp.where(tmin == txn, 0, jnp.where(tmin == tyn, 1, 2))
-    sign = jnp.where(axis == 0, jnp.where(tx1 < tx2, -1.0, 1.0),
-                     jnp.where(axis == 1, jnp.where(ty1 < ty2, -1.0, 1.0), jnp.where(tz1 < tz2, -1.0, 1.0)))
-    local = jnp.stack([lox + tmin * ldx, loy + tmin * ldy, loz + tmin * dz], -1)
-    best_t = jnp.where(closer, tmin, best_t)
-    best_k = jnp.where(closer, k, best_k)
-    best_axis = jnp.where(closer, axis, best_axis)
-    best_sign = jnp.where(closer, sign, best_sign)
-    best_local = jnp.where(closer[..., None], local, best_local)
-  return best_t, best_k, best_axis, best_sign, best_local
-
-
-def _visible(obj: jax.Array, origin: jax.Array, heading: jax.Array, n: int) -> jax.Array:
-  """Indices [n] of the boxes nearest to the camera among those not behind it."""
-  c, s = jnp.cos(heading), jnp.sin(heading)
-  rx, ry = obj[0] - origin[0], obj[1] - origin[1]
-  fwd = c * rx + s * ry
-  reach = 0.5 * jnp.maximum(obj[3], obj[4])
-  dist = jnp.sqrt(rx * rx + ry * ry)
-  key = jnp.where(fwd + reach > 0.0, dist, 1e6 + dist)
-  return jnp.argsort(key)[:n]
-
-
-def _object_colour(kind, color, brake, signal, light_state, axis, sign, local, size):
-  """Colour of the hit point on one object face (all args already gathered for the hit object)."""
-  ln, wd, z1 = size[..., 0], size[..., 1], size[..., 2]
-  lx, ly, lz = local[..., 0], local[..., 1], local[..., 2]
-  zf = lz / jnp.maximum(z1, 1e-3)
-  shade = jnp.where(axis == 2, 1.0, jnp.where(axis == 0, 0.82, 0.66))[..., None]
-  vehicle = VEHICLE_PALETTE[color % 8]
-  # Vehicles: glass band, lamps on front/rear faces.
-  body = jnp.where(((zf > 0.62) & (zf < 0.93) & (axis != 2))[..., None], GLASS, vehicle)
-  end_face = axis == 0
-  rear = end_face & (sign < 0)
-  lamp_band = (zf > 0.42) & (zf < 0.58)
-  yf = ly / jnp.maximum(0.5 * wd, 1e-3)  # -1 right edge .. +1 left edge
-  outer = jnp.abs(yf) > 0.72
-  inner = (jnp.abs(yf) > 0.38) & ~outer
-  brake_col = jnp.where(brake[..., None], BRAKE_ON, BRAKE_OFF)
-  left_on = (signal == 1) | (signal == 3)
-  right_on = (signal == 2) | (signal == 3)
-  # On the rear face the vehicle's left is at +y local; the front face likewise (box frame).
-  ind_on = jnp.where(yf > 0, left_on, right_on)
-  ind_col = jnp.where(ind_on[..., None], INDICATOR_ON, INDICATOR_OFF)
-  body = jnp.where((rear & lamp_band & inner)[..., None], brake_col, body)
-  body = jnp.where((end_face & lamp_band & outer)[..., None], ind_col, body)
-  body = jnp.where((end_face & ~rear & lamp_band & inner)[..., None], jnp.array([0.95, 0.95, 0.85]), body)
-  veh_col = body * jnp.where((end_face & lamp_band & (inner | outer))[..., None], 1.0, shade)
-  # Pedestrians / cyclists: legs, torso, head.
-  person = jnp.where((zf < 0.48)[..., None], jnp.array([0.15, 0.17, 0.30]),
-                     jnp.where((zf < 0.86)[..., None], CLOTHES[color % 8], jnp.array([0.85, 0.68, 0.55])))
-  person = person * shade
-  cone = jnp.where(((zf > 0.5) & (zf < 0.7))[..., None], WHITE, CONE) * shade
-  pole = POLE * shade
-  band = jnp.floor((lz - SIGNAL_BOTTOM) / SIGNAL_BAND).astype(jnp.int32)  # 0 green, 1 yellow, 2 red
-  lamp = 2 - jnp.clip(band, 0, 2)  # LAMP_ON index: 0 red, 1 yellow, 2 green
-  lit = ((light_state == 3) & (lamp == 0)) | ((light_state == 2) & (lamp == 1)) | ((light_state == 1) & (lamp == 2))
-  facing = end_face & (sign > 0)
-  signal_col = jnp.where((lit & facing)[..., None], LAMP_ON[lamp], LAMP_OFF)
-  out = jnp.where((kind == schema.VEHICLE)[..., None], veh_col, cone)
-  out = jnp.where(((kind == schema.PEDESTRIAN) | (kind == schema.CYCLIST))[..., None], person, out)
-  out = jnp.where((kind == KIND_POLE)[..., None], pole, out)
-  out = jnp.where((kind == KIND_SIGNAL)[..., None], signal_col, out)
-  return out
 
 
 def render_camera(cfg: wconfig.WorldConfig, rays: jax.Array, ego_pose: jax.Array, obj: jax.Array,
@@ -264,10 +283,10 @@ def render_camera(cfg: wconfig.WorldConfig, rays: jax.Array, ego_pose: jax.Array
   vis = _visible(obj, origin, ego_pose[2], min(VISIBLE_OBJECTS, obj.shape[1]))
   obj_v = obj[:, vis]
   t_near, k_near, axis, sign, local_n = _box_hits(origin, dirs, obj_v)
-  nearest = vis[k_near]
-  size = jnp.stack([obj[3], obj[4], obj[6]], -1)[nearest]
-  obj_col = _object_colour(obj_kind[nearest], obj_color[nearest], obj_brake[nearest], obj_signal[nearest],
-                           light_state, axis, sign, local_n, size)
+  size = jnp.stack([_select(k_near, obj_v[3]), _select(k_near, obj_v[4]), _select(k_near, obj_v[6])], -1)
+  pick = lambda a: _select(k_near, a[vis])  # noqa: E731
+  obj_col = _object_colour(pick(obj_kind), pick(obj_color), pick(obj_brake.astype(jnp.int32)) > 0,
+                           pick(obj_signal), light_state, axis, sign, local_n, size)
   box_first = t_near < t_ground
   col = jnp.where(box_first[..., None], obj_col, jnp.where(down[..., None], ground, sky))
   dist = jnp.minimum(t_near, t_ground)

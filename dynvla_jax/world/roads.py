@@ -23,7 +23,7 @@ MAX_ROADS = 2  # road 0 carries the ego; road 1 is the cross road of a junction
 LANE_SLOTS = 8  # lane ids: road * 2 * LANE_SLOTS + (0..7 forward | 8..15 oncoming)
 NO_LANE = -1
 JUNCTION_LANE = -2
-_EPS_CURV = 1e-6
+_EPS_CURV = 1e-4  # below it: the first-order (small-curvature) expansion, exact to O(k^2 s^3)
 
 
 @struct.dataclass
@@ -70,7 +70,11 @@ def frenet(pose: jax.Array, curvature: jax.Array, points: jax.Array) -> tuple[ja
   dist = jnp.sqrt(vx * vx + vy * vy)
   d_curved = 1.0 / k - sign * dist
   s_curved = jnp.arctan2(sign * vx, -sign * vy) / k
-  return jnp.where(straight, qx, s_curved), jnp.where(straight, qy, d_curved)
+  # Nearly straight: x = s (1 - k d), y = d + k s^2 / 2 to first order in k (1/k would lose float32
+  # precision).
+  d_small = qy - 0.5 * curvature * qx * qx
+  s_small = qx * (1.0 + curvature * d_small)
+  return jnp.where(straight, s_small, s_curved), jnp.where(straight, d_small, d_curved)
 
 
 def frenet_to_xy(pose: jax.Array, curvature: jax.Array, s: jax.Array, d: jax.Array) -> jax.Array:
@@ -80,9 +84,9 @@ def frenet_to_xy(pose: jax.Array, curvature: jax.Array, s: jax.Array, d: jax.Arr
   ks = k * s
   lx_curved = (1.0 / k - d) * jnp.sin(ks)
   ly_curved = 1.0 / k - (1.0 / k - d) * jnp.cos(ks)
-  lx = jnp.where(straight, s, lx_curved)
-  ly = jnp.where(straight, d, ly_curved)
-  heading = pose[2] + jnp.where(straight, 0.0, ks)
+  lx = jnp.where(straight, s * (1.0 - curvature * d), lx_curved)
+  ly = jnp.where(straight, d + 0.5 * curvature * s * s, ly_curved)
+  heading = pose[2] + curvature * s
   c, s_ = _rot(pose[2])
   x = pose[0] + c * lx - s_ * ly
   y = pose[1] + s_ * lx + c * ly

@@ -187,20 +187,23 @@ def sample(key: jax.Array, family: jax.Array, cfg: wconfig.WorldConfig) -> Scena
 
   # Ego-lane leader.
   lead_gap = jnp.where(is_("emergency_brake"), _u(k(), 10.0, 24.0),
-                       jnp.where(is_("overtaking"), _u(k(), 22.0, 40.0), _u(k(), 18.0, 50.0)))
+                       jnp.where(is_("overtaking"), _u(k(), 32.0, 55.0), _u(k(), 18.0, 50.0)))
   lead_len = jnp.where(is_("overtaking"), _choice(k(), [4.6, 10.0, 12.0]), veh_len)
   lead_s = s0_ego + EGO_FRONT_LENGTH + lead_gap + 0.5 * lead_len
   stopped_lead = is_("overtaking") & (_u(k(), 0, 1) < 0.5)
+  slows = _u(k(), 0, 1) < 0.4
   lead_v = jnp.where(is_("emergency_brake"), ego_v0 * _u(k(), 0.9, 1.1),
                      jnp.where(is_("overtaking"), jnp.where(stopped_lead, 0.0, _u(k(), 1.5, 4.0)),
-                               limit * _u(k(), 0.75, 1.0)))
+                               limit * _u(k(), 0.5, 1.0)))
   has_lead = (is_("lane_follow") & (_u(k(), 0, 1) < 0.65)) | is_("emergency_brake") | is_("overtaking") | (
-      is_("traffic_light") & (_u(k(), 0, 1) < 0.4)) | (is_("cut_in") & (_u(k(), 0, 1) < 0.3))
+      is_("traffic_light") & (_u(k(), 0, 1) < 0.75)) | (is_("cut_in") & (_u(k(), 0, 1) < 0.3))
   put(SLOT_LEADER, valid=has_lead, kind=schema.VEHICLE, s0=lead_s, d0=d_ego, v0=lead_v, v_des=lead_v,
       length=lead_len, width=jnp.where(lead_len > 8, 2.5, 1.9), height=jnp.where(lead_len > 8, 3.2, 1.5),
       moving=~stopped_lead, hazard=stopped_lead,
-      brake_time=jnp.where(is_("emergency_brake"), _u(k(), -0.7, 0.7), INF),
-      brake_decel=_u(k(), 4.5, 7.0))
+      # Emergency brake: hard, from about t. Lane following: sometimes the leader slows for traffic.
+      brake_time=jnp.where(is_("emergency_brake"), _u(k(), -0.7, 0.7),
+                           jnp.where(is_("lane_follow") & slows, _u(k(), -0.5, 2.0), INF)),
+      brake_decel=jnp.where(is_("emergency_brake"), _u(k(), 4.5, 7.0), _u(k(), 1.0, 2.5)))
 
   # Adjacent lane: the cut-in vehicle, or ordinary adjacent traffic (never in overtaking's free lane).
   left_ok = ego_lane > 0
@@ -208,16 +211,16 @@ def sample(key: jax.Array, family: jax.Array, cfg: wconfig.WorldConfig) -> Scena
   go_left = jnp.where(left_ok & right_ok, _u(k(), 0, 1) < 0.5, left_ok)
   adj_lane = jnp.where(go_left, ego_lane - 1, ego_lane + 1)
   adj_d = -(adj_lane + 0.5) * w
-  cut_ind = _u(k(), -1.0, 0.0)
-  cut_v = ego_v0 * _u(k(), 0.6, 0.85)
-  adj_s = jnp.where(is_("cut_in"), s0_ego + _u(k(), 6.0, 16.0), s0_ego + _u(k(), -25.0, 45.0))
+  cut_ind = _u(k(), -1.5, -0.3)
+  cut_v = ego_v0 * _u(k(), 0.7, 0.9)
+  adj_s = jnp.where(is_("cut_in"), s0_ego + _u(k(), 10.0, 22.0), s0_ego + _u(k(), -25.0, 45.0))
   adj_v = jnp.where(is_("cut_in"), cut_v, limit * _u(k(), 0.7, 1.0))
   has_adj = (left_ok | right_ok) & (is_("cut_in") | (~is_("overtaking") & ~turn & (_u(k(), 0, 1) < 0.6)))
   put(SLOT_ADJ, valid=has_adj, kind=schema.VEHICLE, s0=adj_s, d0=adj_d, v0=adj_v, v_des=adj_v,
       length=jnp.minimum(veh_len, 5.2),
       lc_indicator=jnp.where(is_("cut_in"), cut_ind, INF),
-      lc_start=jnp.where(is_("cut_in"), cut_ind + _u(k(), 0.6, 1.4), INF),
-      lc_duration=_u(k(), 2.0, 3.0), lc_target=d_ego)
+      lc_start=jnp.where(is_("cut_in"), cut_ind + _u(k(), 0.8, 1.6), INF),
+      lc_duration=_u(k(), 2.5, 3.5), lc_target=d_ego)
   # A second vehicle in some other forward lane.
   other_lane = jnp.floor(_u(k(), 0, 1) * nf).astype(jnp.int32)
   has_adj2 = (other_lane != ego_lane) & ~is_("overtaking") & ~turn & (_u(k(), 0, 1) < 0.5)
@@ -242,7 +245,7 @@ def sample(key: jax.Array, family: jax.Array, cfg: wconfig.WorldConfig) -> Scena
     lane1 = jnp.floor(_u(k(), 0, 1) * n1).astype(jnp.int32)
     d1 = jnp.where(from_left, -(lane1 + 0.5) * w1, (lane1 + 0.5) * w1)
     v_c = _u(k(), 7.0, 12.0)
-    t_meet = t_cv + _u(k(), -0.8, 0.8) if i == 0 else t_cv + _u(k(), 2.0, 4.0)
+    t_meet = t_cv + _u(k(), -0.8, 0.8) if i == 0 else t_cv + _u(k(), 1.0, 2.0)  # a platoon
     t_meet = jnp.where(turn, _u(k(), 2.5, 5.5) if i == 0 else _u(k(), 4.0, 7.0), t_meet)
     s_meet = len1 / 2 - d_ego  # road-1 arc length where it crosses the ego's lane line (y = d_ego)
     s_flow = s_meet - direction * v_c * (t_meet + t_hist)
@@ -295,6 +298,8 @@ def sample(key: jax.Array, family: jax.Array, cfg: wconfig.WorldConfig) -> Scena
   plan = agents.AgentPlan(**p)
   return Scenario(family=family, road=road, route=dense, ego_u0=ego_u0, ego_v0=ego_v0, speed_limit=limit,
                   stop_u=stop_u, stop_s=stop_s,
-                  lane_change_left=~junction & ~is_("give_way") & left_ok,
-                  lane_change_right=~junction & ~is_("give_way") & right_ok,
+                  # Lane changes are the answer to a slow leader (overtaking) or free-flow traffic;
+                  # in the other families the expert has to brake, yield or turn.
+                  lane_change_left=(is_("overtaking") | is_("lane_follow")) & left_ok,
+                  lane_change_right=(is_("overtaking") | is_("lane_follow")) & right_ok,
                   command=command, light=light, plan=plan)

@@ -1,8 +1,9 @@
 """FAST round trip on the world's own trajectories (dynvla_jax.world.dataset; Pertsch et al. 2025).
 
-Generating scenes compiles the world's renderers, tens of seconds on two CPU cores, so this module
-generates one small batch per split once and is marked slow. It skips while the dataset module does
-not exist yet.
+Generating scenes compiles the world's renderers (~45 s on two shared CPU cores when this module runs
+alone; shared with the world tests in a full run, which use the same session config from
+``tests/conftest.py``), so it generates one small set once and is marked slow (``pytest -m "not slow"``
+leaves it out). It skips if the dataset module is missing.
 """
 
 from __future__ import annotations
@@ -18,15 +19,12 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def world():
+def world(tiny_world_cfg):
+  # tests/conftest.py's session world config: its compiled generator is shared with the world tests.
   dataset = pytest.importorskip("dynvla_jax.world.dataset")
-  from dynvla_jax.world import config as wconfig
-
-  cfg = wconfig.get_world_config("tiny")
-  n = cfg.gen_batch  # one compiled call per split
-  train = np.concatenate([np.asarray(dataset.generate(cfg, "train", start=s, size=n).trajectory)
-                          for s in range(0, 4 * n, n)])
-  test = np.asarray(dataset.generate(cfg, "test", start=0, size=n).trajectory)
+  cfg = tiny_world_cfg
+  train = np.asarray(dataset.generate(cfg, "train", 0, cfg.num_train).trajectory)
+  test = np.asarray(dataset.generate(cfg, "test", 0, cfg.num_test).trajectory)
   return train.astype(np.float32), test.astype(np.float32)
 
 

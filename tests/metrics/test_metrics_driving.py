@@ -53,7 +53,7 @@ def test_red_light_compliance():
   sc = scenes.stack([scenes.scene(road, route, light=light)] * 3
                     + [scenes.scene(road, route, light=GREEN)])
   plans = np.stack([scenes.plan(10.0), scenes.plan(3.0), scenes.plan(10.0), scenes.plan(10.0)])
-  egos = np.stack([scenes.ego_state(10.0), scenes.ego_state(3.0), scenes.ego_state(10.0), scenes.ego_state(10.0)])
+  egos = np.stack([scenes.ego_state(v) for v in (10.0, 3.0, 10.0, 10.0)])
   # Case 2 runs the light but the light turns red only after the crossing (front bumper at x = 20 at
   # t ~ 1.6 s): make it red from 3 s on.
   light_late = np.full(51, GREEN, np.int32)
@@ -94,8 +94,8 @@ def test_evaluate_aggregates_per_family(catalogue):
     assert out["per_family"][fam]["pdms"] == pytest.approx(float(pdms[family == i].mean()), abs=1e-6)
   assert all(np.isfinite(v) for v in out["overall"].values() if v == v)
   # A padded last chunk (20 samples in a chunk of 22) drops the padding.
-  first = types.SimpleNamespace(ego_state=egos[:20], trajectory=refs[:20], scene=jax.tree.map(lambda x: x[:20], sc),
-                                family=family[:20])
+  first = types.SimpleNamespace(ego_state=egos[:20], trajectory=refs[:20],
+                                scene=jax.tree.map(lambda x: x[:20], sc), family=family[:20])
   padded = baselines.evaluate(plans[:20], first, batch_size=len(names))
   assert padded["count"] == 20
   assert padded["overall"]["pdms"] == pytest.approx(float(pdms[:20].mean()), abs=1e-6)

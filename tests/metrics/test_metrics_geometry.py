@@ -72,7 +72,8 @@ def test_segment_intersects_box_matches_polygon_test():
   p, q = rng.uniform(-5, 5, (1500, 2)).astype(np.float32), rng.uniform(-5, 5, (1500, 2)).astype(np.float32)
   got = np.asarray(segment_intersects_box(p, q, boxes))
   corners = np.asarray(box_corners(boxes), np.float64)
-  want = np.array([any(_seg_cross(pp, qq, c[j], c[(j + 1) % 4]) for j in range(4)) or Path(c).contains_point(pp)
+  want = np.array([any(_seg_cross(pp, qq, c[j], c[(j + 1) % 4]) for j in range(4))
+                   or Path(c).contains_point(pp)
                    for pp, qq, c in zip(p.astype(np.float64), q.astype(np.float64), corners)])
   assert 0.15 < want.mean() < 0.85
   np.testing.assert_array_equal(got, want)

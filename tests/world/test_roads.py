@@ -20,7 +20,8 @@ def straight_map(lanes_fwd=2, lanes_back=1, width=3.5, length=200.0, junction=Fa
 
 
 @hypothesis.settings(max_examples=40, deadline=None)
-@hypothesis.given(st.floats(-0.02, 0.02), st.floats(-20, 150), st.floats(-8, 8), st.floats(-3.0, 3.0))
+@hypothesis.given(st.one_of(st.floats(-0.02, 0.02), st.sampled_from([0.0, 1e-6, -1e-6, 9.9e-5, 1e-4, -1e-4])),
+                  st.floats(-20, 150), st.floats(-8, 8), st.floats(-3.0, 3.0))
 def test_frenet_round_trip(kappa, s, d, heading):
   pose = jnp.array([5.0, -3.0, heading])
   xy = roads.frenet_to_xy(pose, jnp.float32(kappa), jnp.float32(s), jnp.float32(d))
