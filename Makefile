@@ -21,7 +21,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 run: $(STAMP)
-	$(PY) -m experiments.world --preset $(PRESET) --workdir $(WORKDIR)/world
+	$(PY) -m experiments.world --preset $(PRESET) --workdir $(WORKDIR)/world --cache-dir $(WORKDIR)/cache
+	$(PY) -m experiments.score --preset $(PRESET) --workdir $(WORKDIR)/score --cache-dir $(WORKDIR)/cache
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.world_throughput --preset small

@@ -26,12 +26,9 @@ import numpy as np
 from dynvla_jax.world.roads import wrap_angle
 
 # nuPlan Chrysler Pacifica (get_pacifica_parameters), metres.
-EGO_LENGTH = 5.176  # bumper to bumper
-EGO_WIDTH = 2.297
-EGO_FRONT_LENGTH = 4.049  # rear axle -> front bumper
-EGO_REAR_LENGTH = 1.127  # rear axle -> rear bumper
-EGO_WHEELBASE = 3.089
-EGO_REAR_AXLE_TO_CENTER = 1.461  # rear axle -> box centre, along the heading
+# The ego (nuPlan's Pacifica): one definition, shared with the world.
+from dynvla_jax.world.vehicle import (EGO_FRONT_LENGTH, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER,  # noqa: E402
+                                      EGO_REAR_LENGTH, EGO_WHEELBASE, EGO_WIDTH)
 EGO_HALF_LENGTH = EGO_LENGTH / 2.0
 EGO_HALF_WIDTH = EGO_WIDTH / 2.0
 

@@ -59,16 +59,23 @@ GROUND_PALETTE = jnp.stack([GRASS, ASPHALT, PAVEMENT, KERB, PARKING, WHITE * 0.8
 GROUND_TEXTURE = jnp.array([0.15, 0.06, 0.05, 0.0, 0.05, 0.0])  # texture amplitude per material
 
 
-def ground_colour(road: roads.RoadMap, x, y, footprint):
-  """Colour [..., 3] of ground points; ``footprint`` is the metres a pixel covers there."""
-  pts = jnp.stack([x, y], -1)
+def _road_query(road: roads.RoadMap, pts: jax.Array):
+  """Frenet coordinates of points [..., 2] on every road and the per-road lane layout, shaped [R, 1...]
+  to broadcast against them: (s, d, on_carriageway, in_junction, lane_width, lanes_fwd, lanes_back)."""
   s, d = roads.road_frenet(road, pts)  # [R, ...]
   on = roads.on_roads(road, s, d)
-  in_j = roads.in_junction(road, pts)
-  shape = (-1,) + (1,) * x.ndim
+  shape = (-1,) + (1,) * (pts.ndim - 1)
   w = road.lane_width.reshape(shape)
   nf = road.lanes_fwd.reshape(shape).astype(jnp.float32)
   nb = road.lanes_back.reshape(shape).astype(jnp.float32)
+  return s, d, on, roads.in_junction(road, pts), w, nf, nb
+
+
+def ground_colour(road: roads.RoadMap, x, y, footprint):
+  """Colour [..., 3] of ground points; ``footprint`` is the metres a pixel covers there."""
+  pts = jnp.stack([x, y], -1)
+  s, d, on, in_j, w, nf, nb = _road_query(road, pts)
+  shape = w.shape
   along = (s >= 0) & (s <= road.length.reshape(shape)) & road.valid.reshape(shape)
   # Distance beyond the carriageway edge on either side (kerbs, pavements).
   beyond = jnp.maximum(-nf * w - d, d - nb * w)
@@ -311,13 +318,7 @@ def render_bev(cfg: wconfig.WorldConfig, cells: jax.Array, ego_pose: jax.Array, 
   y = ego_pose[1] + s * cells[..., 0] + c * cells[..., 1]
   pts = jnp.stack([x, y], -1)
   cell = max(cfg.bev_forward_m / cfg.bev_height, cfg.bev_lateral_m / cfg.bev_width)
-  sf, df = roads.road_frenet(road, pts)
-  on = roads.on_roads(road, sf, df)
-  in_j = roads.in_junction(road, pts)
-  shape = (-1,) + (1,) * x.ndim
-  w = road.lane_width.reshape(shape)
-  nf = road.lanes_fwd.reshape(shape).astype(jnp.float32)
-  nb = road.lanes_back.reshape(shape).astype(jnp.float32)
+  _, df, on, in_j, w, nf, nb = _road_query(road, pts)
   k = jnp.round(df / w)
   marking = on & (jnp.abs(df - k * w) < 0.5 * cell) & (k > -nf - 0.5) & (k < nb + 0.5) & ~in_j[None]
   cls = jnp.where(jnp.any(on, 0) | in_j, 1, 0)
