@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 PRESET ?= small
 WORKDIR ?= runs/$(PRESET)
 
-.PHONY: install test run bench clean
+.PHONY: install test run bench lint clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,9 @@ test: $(STAMP)
 run: $(STAMP)
 	$(PY) -m experiments.world --preset $(PRESET) --workdir $(WORKDIR)/world --cache-dir $(WORKDIR)/cache
 	$(PY) -m experiments.score --preset $(PRESET) --workdir $(WORKDIR)/score --cache-dir $(WORKDIR)/cache
+
+lint: $(STAMP)
+	$(PY) -m ruff check dynvla_jax experiments benchmarks tests
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.world_throughput --preset small

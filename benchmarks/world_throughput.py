@@ -15,19 +15,25 @@ import platform
 import resource
 import time
 
-import jax
-
-from dynvla_jax.world import config as wconfig
-from dynvla_jax.world import dataset
-from dynvla_jax.world import generate
+PRESETS = ("tiny", "small", "base", "paper")
 
 
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__)
-  ap.add_argument("--preset", default="small", choices=wconfig.PRESETS)
+  ap.add_argument("--preset", default="small", choices=PRESETS)
   ap.add_argument("--batches", type=int, default=8)
   ap.add_argument("--gen-batch", type=int, default=None)
+  ap.add_argument("--host-devices", type=int, default=1,
+                  help="split the CPU into N XLA devices and shard the scenes across them")
   args = ap.parse_args(argv)
+  if args.host_devices > 1:  # must be set before jax is imported
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + f" --xla_force_host_platform_device_count={args.host_devices}")
+  import jax
+
+  from dynvla_jax.world import config as wconfig
+  from dynvla_jax.world import dataset
+  from dynvla_jax.world import generate
   cfg = wconfig.get_world_config(args.preset)
   if args.gen_batch:
     cfg = cfg.replace(gen_batch=args.gen_batch)
@@ -53,7 +59,7 @@ def main(argv=None):
       "cpu_ms_per_sample": 1000 * cpu / n, "cpu_utilization": cpu / dt,
       "image_hw": [cfg.image_height, cfg.image_width], "num_images": cfg.num_images,
       "bev_hw": [cfg.bev_height, cfg.bev_width], "num_bev": cfg.num_bev,
-      "cpu_count": os.cpu_count(), "load_avg_1m": os.getloadavg()[0], "jax": jax.__version__,
+      "host_devices": len(jax.local_devices()), "cpu_count": os.cpu_count(), "load_avg_1m": os.getloadavg()[0], "jax": jax.__version__,
       "machine": platform.machine(),
   }, indent=1))
 

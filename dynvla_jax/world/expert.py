@@ -212,7 +212,7 @@ def drive(route, road, log: agents_lib.AgentLog, agent_length, agent_width, ligh
   # Nothing safe: keep the proposal that stays collision-free longest, preferring slower ones.
   fallback = results.nc + 0.5 * results.dac + allowed_g - 0.01 * frac_g
   choice = jnp.where(jnp.any(safe > 0), jnp.argmax(score), jnp.argmax(fallback))
-  fu, fv, fa, fpose = pu[choice], pv[choice], pa[choice], ppose[choice]
+  fv, fa, fpose = pv[choice], pa[choice], ppose[choice]
   pose = jnp.concatenate([hpose[:-1], fpose], axis=0)
   speed = jnp.concatenate([hv[:-1], fv])
   accel = jnp.concatenate([ha[:-1], fa])

@@ -138,5 +138,17 @@ def generate_scene(key: jax.Array, family: jax.Array, cfg: wconfig.WorldConfig) 
 
 @functools.lru_cache(maxsize=16)
 def batch_generator(cfg: wconfig.WorldConfig):
-  """A jit-compiled function (keys [B, 2], families [B]) -> Sample batch, cached per config."""
-  return jax.jit(jax.vmap(functools.partial(generate_scene, cfg=cfg)))
+  """A jit-compiled function (keys [B, 2], families [B]) -> Sample batch, cached per config.
+
+  With several local devices (e.g. ``--xla_force_host_platform_device_count`` on a CPU host, where
+  XLA runs each device's program on its own thread) and ``gen_batch`` divisible by their number, the
+  scene axis is sharded across them. Scenes are independent, so the samples are the same (images
+  exactly; floats up to the rounding of the per-device program, which XLA compiles for its own shape).
+  """
+  fn = jax.vmap(functools.partial(generate_scene, cfg=cfg))
+  devices = jax.local_devices()
+  if len(devices) > 1 and cfg.gen_batch % len(devices) == 0:
+    mesh = jax.sharding.Mesh(np.array(devices), ("scenes",))
+    shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("scenes"))
+    return jax.jit(fn, in_shardings=(shard, shard), out_shardings=shard)
+  return jax.jit(fn)

@@ -18,7 +18,7 @@ from hypothesis import given, settings, strategies as st
 import jax
 import numpy as np
 
-from dynvla_jax.metrics import pdm, scenes, tracking
+from dynvla_jax.metrics import pdm, scenes
 from dynvla_jax.world import roads
 
 @functools.lru_cache(maxsize=1)
