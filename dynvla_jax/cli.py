@@ -60,3 +60,21 @@ def parse_overrides(items: list[str], cls: type) -> dict[str, Any]:
       raise ValueError(f"unknown {cls.__name__} field {key!r}; valid fields: {sorted(fields)}")
     out[key] = _coerce(value, hints.get(key, str), key)
   return out
+
+
+def add_world_arguments(ap, num_samples_help: str = "default: the whole split") -> None:
+  """The options every world-reading experiment shares: preset, workdir, sample count, cache, overrides."""
+  from dynvla_jax.world import config as wconfig
+
+  ap.add_argument("--preset", default="small", choices=wconfig.PRESETS)
+  ap.add_argument("--workdir", required=True)
+  ap.add_argument("--num-samples", type=int, default=None, help=num_samples_help)
+  ap.add_argument("--cache-dir", default=None, help="on-disk cache of generated shards")
+  ap.add_argument("overrides", nargs="*", help="WorldConfig field=value")
+
+
+def world_config(args):
+  """The WorldConfig of parsed ``add_world_arguments`` options."""
+  from dynvla_jax.world import config as wconfig
+
+  return wconfig.get_world_config(args.preset, **parse_overrides(args.overrides, wconfig.WorldConfig))

@@ -12,21 +12,16 @@ from __future__ import annotations
 
 import argparse
 
-from dynvla_jax.cli import parse_overrides
+from dynvla_jax.cli import add_world_arguments, world_config
 from dynvla_jax.metrics import score_baselines
-from dynvla_jax.world import config as wconfig
 
 
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--preset", default="small", choices=wconfig.PRESETS)
-  ap.add_argument("--workdir", required=True)
-  ap.add_argument("--num-samples", type=int, default=None, help="default: the whole test split")
-  ap.add_argument("--cache-dir", default=None, help="on-disk cache of generated shards")
+  add_world_arguments(ap, num_samples_help="default: the whole test split")
   ap.add_argument("--seed", type=int, default=0, help="noise of the noisy expert")
-  ap.add_argument("overrides", nargs="*", help="WorldConfig field=value")
   args = ap.parse_args(argv)
-  cfg = wconfig.get_world_config(args.preset, **parse_overrides(args.overrides, wconfig.WorldConfig))
+  cfg = world_config(args)
   out = score_baselines.main(cfg, args.workdir, num_samples=args.num_samples, cache_dir=args.cache_dir,
                              seed=args.seed)
   print(out["table"])

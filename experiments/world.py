@@ -12,22 +12,18 @@ from __future__ import annotations
 import argparse
 import json
 
-from dynvla_jax.cli import parse_overrides
+from dynvla_jax.cli import add_world_arguments, world_config
 from dynvla_jax.world import config as wconfig
 from dynvla_jax.world import preview
 
 
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--preset", default="small", choices=wconfig.PRESETS)
-  ap.add_argument("--workdir", required=True)
+  add_world_arguments(ap)
   ap.add_argument("--split", default="test", choices=wconfig.SPLITS)
-  ap.add_argument("--num-samples", type=int, default=None, help="default: the whole split")
-  ap.add_argument("--cache-dir", default=None, help="on-disk cache of generated shards")
   ap.add_argument("--per-family", type=int, default=1, help="contact-sheet rows per family")
-  ap.add_argument("overrides", nargs="*", help="WorldConfig field=value")
   args = ap.parse_args(argv)
-  cfg = wconfig.get_world_config(args.preset, **parse_overrides(args.overrides, wconfig.WorldConfig))
+  cfg = world_config(args)
   stats = preview.main(cfg, args.workdir, split=args.split, num_samples=args.num_samples,
                        cache_dir=args.cache_dir, preview_per_family=args.per_family)
   print(json.dumps({k: stats[k] for k in ("num_samples", "samples_per_family", "leader_brakes_share",
