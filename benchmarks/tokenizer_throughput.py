@@ -25,7 +25,6 @@ import numpy as np
 from dynvla_jax.models import dynamics_tokenizer as dt
 from dynvla_jax.stages import tokenizer as stage
 from dynvla_jax.train import config as config_lib
-from dynvla_jax.train import loop
 from dynvla_jax.train import optimizer
 from dynvla_jax.train import sharding
 from dynvla_jax.train import state as state_lib
@@ -39,8 +38,8 @@ def _transformer_flops(seq: int, d: int, f: int, depth: int) -> int:
 def forward_flops(c: dt.TokenizerConfig) -> dict[str, int]:
   """Matmul FLOPs of one example's forward pass, by component (2 * m * n * k each)."""
   n, d, v = c.num_tokens, c.hidden, c.d_vq
-  np_, nb = c.num_patches, c.num_bev_patches
-  pix, bpix = c.patch_size**2 * 3, c.bev_patch_size**2 * c.num_bev_classes
+  np_, nd, nb = c.num_patches, c.num_dec_patches, c.num_bev_patches
+  pix, dpix, bpix = c.patch_size**2 * 3, c.img_dec_patch**2 * 3, c.bev_patch_size**2 * c.num_bev_classes
   out = {
       "encoder": 2 * (2 * np_) * pix * d + _transformer_flops(2 * np_ + n, d, c.mlp_dim, c.enc_layers)
                  + 2 * n * d * v,
@@ -49,11 +48,11 @@ def forward_flops(c: dt.TokenizerConfig) -> dict[str, int]:
   if c.decouple:
     out["action"] = 2 * c.n_ego * v * c.action_hidden + 2 * c.action_hidden * 3
   if c.image_branch:
-    out["image_decoder"] = (2 * np_ * pix * d + 2 * n * v * d + _transformer_flops(np_ + n, d, c.mlp_dim, c.dec_layers)
-                            + 2 * np_ * d * pix)
+    out["image_decoder"] = (2 * nd * dpix * d + 2 * n * v * d + 2 * nd * d * dpix
+                            + _transformer_flops(nd + n, d, c.mlp_dim, c.dec_layers))
   if c.bev_branch:
-    out["bev_decoder"] = (2 * nb * bpix * d + 2 * n * v * d + _transformer_flops(nb + n, d, c.mlp_dim, c.dec_layers)
-                          + 2 * nb * d * bpix)
+    out["bev_decoder"] = (2 * nb * bpix * d + 2 * n * v * d + 2 * nb * d * bpix
+                          + _transformer_flops(nb + n, d, c.mlp_dim, c.dec_layers))
   return out
 
 
@@ -75,8 +74,10 @@ def synthetic_batch(cfg: stage.TokenizerStageConfig, seed: int = 0) -> stage.Tok
   rs = np.random.default_rng(seed)
   b, (h, w), (hb, wb) = cfg.loop.batch_size, cfg.model.image_size, cfg.model.bev_size
   return stage.TokenizerBatch(
-      obs_t=rs.integers(0, 256, (b, h, w, 3), dtype=np.uint8), obs_t1=rs.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
-      bev_t=rs.integers(0, 6, (b, hb, wb), dtype=np.uint8), bev_t1=rs.integers(0, 6, (b, hb, wb), dtype=np.uint8),
+      obs_t=rs.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
+      obs_t1=rs.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
+      bev_t=rs.integers(0, 6, (b, hb, wb), dtype=np.uint8),
+      bev_t1=rs.integers(0, 6, (b, hb, wb), dtype=np.uint8),
       action=rs.normal(size=(b, 3)).astype(np.float32))
 
 
@@ -89,8 +90,8 @@ def run(cfg: stage.TokenizerStageConfig, steps: int, peak: float | None = None) 
   task = stage.make_task(cfg, clips)
   tx = optimizer.make(cfg.optim, cfg.loop.steps)
   st, shardings = state_lib.init_train_state(task.init, tx, jax.random.key(0), mesh)
-  step = state_lib.jit_train_step(state_lib.make_train_step(task.loss, tx, optimizer.schedule(cfg.optim, steps),
-                                                            task.post_update), shardings, mesh)
+  raw = state_lib.make_train_step(task.loss, tx, optimizer.schedule(cfg.optim, steps), task.post_update)
+  step = state_lib.jit_train_step(raw, shardings, mesh)
   dev_batch = sharding.shard_batch(batch, mesh)
   rng = jax.random.key(1)
   t = time.perf_counter()
@@ -110,7 +111,10 @@ def run(cfg: stage.TokenizerStageConfig, steps: int, peak: float | None = None) 
   model_flops = 3 * sum(fwd.values()) * cfg.loop.batch_size
   peak = peak or measure_peak()
   return {
-      "device": str(jax.devices()[0].device_kind), "cpu_count": os.cpu_count(), "platform": platform.machine(),
+      "device": str(jax.devices()[0].device_kind), "cpu_count": os.cpu_count(),
+      "platform": platform.machine(),
+      # Other jobs on a shared machine lower both the peak and the step rate; MFU, their ratio, less so.
+      "load_average_1min": os.getloadavg()[0],
       "batch_size": cfg.loop.batch_size, "steps_timed": steps, "compile_seconds": compile_s,
       "seconds_per_step": dt_s, "steps_per_sec": 1.0 / dt_s, "examples_per_sec": cfg.loop.batch_size / dt_s,
       "model_flops_per_step": model_flops, "forward_flops_per_example": fwd,

@@ -18,6 +18,9 @@ Design choices that the paper leaves open (each a config field):
   * Token ids are global: ego tokens are 0..M_ego-1 and env tokens M_ego..M_ego+M_env-1, so the 8
     tokens of a frame pair live in one vocabulary of M_ego + M_env = 128 ids, the "128 distinct
     discrete dynamics token types" the SFT vocabulary reserves (Appendix B).
+  * The image decoder may patchify O_t finer than the encoder (``dec_patch_size``): the dynamics are
+    coarse, the reconstruction is not. The action head predicts the motion relative to a fixed mean
+    and scale (``action_mean``, ``action_scale``).
   * Ablations (the paper's Table 5): ``decouple=False`` uses one query set of N_ego + N_env tokens, one
     codebook of M_ego + M_env codes and no action head; ``image_branch`` / ``bev_branch`` drop a decoder.
 
@@ -50,7 +53,7 @@ Params = Any
 # "paper" is Appendix B exactly (hidden 1024, L_Enc 12, L_Dec 8).
 VARIANTS: dict[str, dict[str, int]] = {
     "mu": dict(hidden=64, enc_layers=1, dec_layers=1, num_heads=2, mlp_dim=128),
-    "S": dict(hidden=128, enc_layers=3, dec_layers=2, num_heads=2, mlp_dim=512),
+    "S": dict(hidden=192, enc_layers=2, dec_layers=2, num_heads=3, mlp_dim=768),
     "B": dict(hidden=512, enc_layers=8, dec_layers=4, num_heads=8, mlp_dim=2048),
     "paper": dict(hidden=1024, enc_layers=12, dec_layers=8, num_heads=16, mlp_dim=4096),
 }
@@ -69,7 +72,11 @@ class TokenizerConfig:
   image_size: tuple[int, int] = (64, 128)  # (H, W) of the camera frames
   bev_size: tuple[int, int] = (64, 64)  # (Hb, Wb) of the BEV class maps
   num_bev_classes: int = 6  # schema.NUM_BEV_CLASSES
-  patch_size: int = 8  # image patch side P
+  patch_size: int = 8  # image patch side P of the encoder
+  # Image patch side of the image decoder (0 = patch_size). The decoder's head maps one token to P*P*3
+  # pixels: with P = 16 at width 192 it cannot re-draw shifted texture, so a finer decoder patch buys
+  # reconstruction detail while the encoder keeps coarse, cheap patches for the dynamics.
+  dec_patch_size: int = 0
   bev_patch_size: int = 8  # BEV patch side
   # Transformer (see VARIANTS).
   hidden: int = 128  # model width D (paper: 1024)
@@ -92,8 +99,11 @@ class TokenizerConfig:
   bev_branch: bool = True  # train / run the BEV decoder D_bev
   # Action regularization head: two-layer MLP from the ego tokens' embeddings.
   action_hidden: int = 256  # width of its hidden layer
-  # Per-dimension scale of (dx m, dy m, dyaw rad) per frame pair, about the world's std (3.6, 0.42, 0.14
-  # at 1 s): the loss divides the error by it so that no dimension dominates L_act.
+  # The head predicts (a - action_mean) / action_scale: per-dimension statistics of (dx m, dy m, dyaw rad)
+  # per frame pair, about the world's (mean 8.3, 0, 0; std 3.6, 0.42, 0.14 at 1 s). Without the mean the
+  # output bias alone needs thousands of Adam steps to reach dx ~ 8 m; the loss divides the error by the
+  # scale so that no dimension dominates L_act.
+  action_mean: tuple[float, float, float] = (8.0, 0.0, 0.0)
   action_scale: tuple[float, float, float] = (4.0, 0.5, 0.15)
   # Numerics.
   dtype: str = "float32"  # compute dtype ("bfloat16" on accelerators); params stay float32
@@ -106,18 +116,23 @@ class TokenizerConfig:
              "a (height, width) tuple of positive ints", v)
     _check(self.image_size[0] % self.patch_size == 0 and self.image_size[1] % self.patch_size == 0,
            "patch_size", f"a divisor of both image sides {self.image_size}", self.patch_size)
+    _check(self.dec_patch_size >= 0 and self.image_size[0] % self.img_dec_patch == 0
+           and self.image_size[1] % self.img_dec_patch == 0, "dec_patch_size",
+           f"0 or a divisor of both image sides {self.image_size}", self.dec_patch_size)
     _check(self.bev_size[0] % self.bev_patch_size == 0 and self.bev_size[1] % self.bev_patch_size == 0,
            "bev_patch_size", f"a divisor of both BEV sides {self.bev_size}", self.bev_patch_size)
     for f in ("hidden", "enc_layers", "dec_layers", "num_heads", "mlp_dim", "n_ego", "n_env", "m_ego",
               "m_env", "d_vq", "action_hidden", "num_bev_classes"):
       v = getattr(self, f)
       _check(isinstance(v, int) and v >= 1, f, "an int >= 1", v)
-    _check(self.hidden % self.num_heads == 0, "num_heads", f"a divisor of hidden={self.hidden}", self.num_heads)
+    _check(self.hidden % self.num_heads == 0, "num_heads", f"a divisor of hidden={self.hidden}",
+           self.num_heads)
     _check(0.0 <= self.vq_beta <= 10.0, "vq_beta", "a float in [0, 10]", self.vq_beta)
     _check(self.image_branch or self.bev_branch, "image_branch/bev_branch", "at least one decoder on",
            (self.image_branch, self.bev_branch))
     _check(len(self.action_scale) == 3 and all(s > 0 for s in self.action_scale), "action_scale",
            "three positive floats", self.action_scale)
+    _check(len(self.action_mean) == 3, "action_mean", "three floats", self.action_mean)
     _check(self.dtype in ("float32", "bfloat16"), "dtype", "'float32' or 'bfloat16'", self.dtype)
 
   # Derived sizes ------------------------------------------------------------------------------------
@@ -134,6 +149,15 @@ class TokenizerConfig:
   @property
   def num_patches(self) -> int:
     return (self.image_size[0] // self.patch_size) * (self.image_size[1] // self.patch_size)
+
+  @property
+  def img_dec_patch(self) -> int:
+    """Patch side of the image decoder."""
+    return self.dec_patch_size or self.patch_size
+
+  @property
+  def num_dec_patches(self) -> int:
+    return (self.image_size[0] // self.img_dec_patch) * (self.image_size[1] // self.img_dec_patch)
 
   @property
   def num_bev_patches(self) -> int:
@@ -255,15 +279,16 @@ class DynamicsTokenizer(nn.Module):
       self.act_fc1 = nn.Dense(c.action_hidden, name="action_fc1")
       self.act_fc2 = nn.Dense(3, name="action_fc2")
     else:
-      self.vq_joint = vq.VectorQuantizer(c.vocab_size, dim=c.d_vq, beta=c.vq_beta, init_std=c.codebook_init_std,
-                                         normalize=c.vq_normalize, name="vq_joint")
+      self.vq_joint = vq.VectorQuantizer(c.vocab_size, dim=c.d_vq, beta=c.vq_beta,
+                                         init_std=c.codebook_init_std, normalize=c.vq_normalize,
+                                         name="vq_joint")
     zeros = nn.initializers.zeros
     if c.image_branch:
       self.img_embed = nn.Dense(c.hidden, dtype=dt, name="img_embed")
-      self.img_pos = layers.PosEmbed(c.num_patches + c.num_tokens, name="img_pos")
+      self.img_pos = layers.PosEmbed(c.num_dec_patches + c.num_tokens, name="img_pos")
       self.img_z = nn.Dense(c.hidden, dtype=dt, name="img_z_embed")
       self.img_decoder = tr(depth=c.dec_layers, name="img_decoder")
-      self.img_head = nn.Dense(c.patch_size**2 * 3, kernel_init=zeros, name="img_head")
+      self.img_head = nn.Dense(c.img_dec_patch**2 * 3, kernel_init=zeros, name="img_head")
     if c.bev_branch:
       self.bev_embed = nn.Dense(c.hidden, dtype=dt, name="bev_embed")
       self.bev_pos = layers.PosEmbed(c.num_bev_patches + c.num_tokens, name="bev_pos")
@@ -317,18 +342,18 @@ class DynamicsTokenizer(nn.Module):
     c = self.config
     h = z[:, :c.n_ego].reshape(z.shape[0], -1)
     h = self.act_fc2(nn.gelu(self.act_fc1(h), approximate=True))
-    return h * jnp.asarray(c.action_scale, jnp.float32)
+    return jnp.asarray(c.action_mean, jnp.float32) + h * jnp.asarray(c.action_scale, jnp.float32)
 
   def decode_image(self, obs_t: jax.Array, z: jax.Array) -> jax.Array:
     """D_img([x_t, z_t]): O_t [B, H, W, 3], z [B, N, V] -> O_hat_{t+1} float [B, H, W, 3], about [-1, 1]."""
     c = self.config
     check_images(obs_t, "O_t", c.image_size)
     img = image_to_float(obs_t)
-    x = self.img_embed(layers.patchify(img, c.patch_size).astype(c.dtype))
+    x = self.img_embed(layers.patchify(img, c.img_dec_patch).astype(c.dtype))
     h = self.img_pos(jnp.concatenate([x, self.img_z(z.astype(c.dtype))], axis=1))
-    h = self.img_decoder(h)[:, :c.num_patches]
+    h = self.img_decoder(h)[:, :c.num_dec_patches]
     delta = self.img_head(h.astype(jnp.float32))
-    return img + layers.unpatchify(delta, c.patch_size, *c.image_size)
+    return img + layers.unpatchify(delta, c.img_dec_patch, *c.image_size)
 
   def decode_bev(self, bev_t: jax.Array, z: jax.Array) -> jax.Array:
     """D_bev([b_t, z_t]): BEV_t int [B, Hb, Wb], z [B, N, V] -> BEV_{t+1} logits float32 [B, Hb, Wb, C]."""

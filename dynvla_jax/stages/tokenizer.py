@@ -69,6 +69,12 @@ class LossConfig:
 class CodebookConfig:
   """Codebook bookkeeping during training; the dead-code restart is off by default (see models.vq)."""
 
+  # "data": codes start as encoder outputs of one init batch (k-means-style data init, as SoundStream and
+  # EnCodec do); "random": N(0, codebook_init_std). At initialisation the encoder's query outputs barely
+  # depend on the input, so randomly placed codes are mostly far from all of them: a few codes win every
+  # lookup and the rest never receive a gradient (collapse within ~100 steps here).
+  init: str = "data"
+  init_pairs: int = 64  # frame pairs encoded for the data init (>= M / N tokens per codebook)
   usage_decay: float = 0.99  # EMA decay of per-code usage (kept in the train state)
   restart: bool = False  # re-seed codes whose usage EMA < restart_threshold / M
   restart_every: int = 200  # steps between restart checks
@@ -77,6 +83,10 @@ class CodebookConfig:
   def __post_init__(self):
     if not 0.0 <= self.usage_decay < 1.0:
       raise ValueError(f"CodebookConfig.usage_decay: expected a float in [0, 1), got {self.usage_decay!r}")
+    if self.init not in ("data", "random"):
+      raise ValueError(f"CodebookConfig.init: expected 'data' or 'random', got {self.init!r}")
+    if self.init_pairs < 1:
+      raise ValueError(f"CodebookConfig.init_pairs: expected an int >= 1, got {self.init_pairs!r}")
     if self.restart_every < 1:
       raise ValueError(f"CodebookConfig.restart_every: expected an int >= 1, got {self.restart_every!r}")
 
@@ -96,7 +106,8 @@ class DataConfig:
     if self.source not in ("world", "synthetic"):
       raise ValueError(f"DataConfig.source: expected 'world' or 'synthetic', got {self.source!r}")
     if self.world_preset not in wconfig.PRESETS:
-      raise ValueError(f"DataConfig.world_preset: expected one of {wconfig.PRESETS}, got {self.world_preset!r}")
+      raise ValueError(f"DataConfig.world_preset: expected one of {wconfig.PRESETS}, "
+                       f"got {self.world_preset!r}")
     if self.train_pool < 0 or self.val_size < 0:
       raise ValueError(f"DataConfig.train_pool/val_size: expected ints >= 0, got "
                        f"{(self.train_pool, self.val_size)}")
@@ -158,12 +169,16 @@ def _tiny() -> TokenizerStageConfig:
 
 
 def _small() -> TokenizerStageConfig:
-  """The CPU demo: train + eval in <= 10 minutes on 2 cores."""
+  """The CPU demo: world generation + train + eval in about 10 minutes on 2 cores."""
+  # Encoder and BEV decoder on 16-pixel patches (4 x 8 image, 4 x 4 BEV patches: the dynamics are
+  # coarse), image decoder on 8-pixel patches (its head re-draws P x P pixels from one 192-wide token,
+  # and at P = 16 it cannot re-draw shifted texture: +0.8 dB over copy vs. +1.2 dB at P = 8 in equal
+  # steps here). Batch 16: more updates for the same compute beat batch 32 in a fixed budget.
   return TokenizerStageConfig(
-      model=_model_for_world("small", patch_size=8, bev_patch_size=8, **dt.VARIANTS["S"]),
-      data=DataConfig(world_preset="small", train_pool=1024),
+      model=_model_for_world("small", patch_size=16, dec_patch_size=8, bev_patch_size=16, **dt.VARIANTS["S"]),
+      data=DataConfig(world_preset="small", train_pool=1024, val_size=256),
       optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
-      loop=config_lib.LoopConfig(steps=1500, batch_size=32, log_every=50, ckpt_every=500))
+      loop=config_lib.LoopConfig(steps=1600, batch_size=16, log_every=50, ckpt_every=400))
 
 
 def _base() -> TokenizerStageConfig:
@@ -381,6 +396,28 @@ def compute_losses(cfg: TokenizerStageConfig, out: dict[str, jax.Array], aux: di
   return total, terms
 
 
+def data_init_codebooks(model_cfg: dt.TokenizerConfig, params: Any, batch: TokenizerBatch,
+                        rng: jax.Array) -> Any:
+  """Codebooks set to distinct encoder outputs of ``batch`` (plus 1% noise), one draw per codebook."""
+  e = dt.DynamicsTokenizer(model_cfg).apply({"params": params}, batch.obs_t, batch.obs_t1,
+                                           method=dt.DynamicsTokenizer.encode_continuous)
+  n_ego = model_cfg.n_ego
+  pools = {"ego": e[:, :n_ego], "env": e[:, n_ego:]} if model_cfg.decouple else {"joint": e}
+  params = dict(params)
+  for i, (name, size) in enumerate(model_cfg.codebooks.items()):
+    pool = pools[name].reshape(-1, model_cfg.d_vq)
+    k_pick, k_noise = jax.random.split(jax.random.fold_in(rng, i))
+    if pool.shape[0] >= size:
+      pick = jax.random.permutation(k_pick, pool.shape[0])[:size]
+    else:
+      pick = jax.random.randint(k_pick, (size,), 0, pool.shape[0])
+    spread = jnp.std(pool, axis=0, keepdims=True)
+    codes = pool[pick] + 0.01 * spread * jax.random.normal(k_noise, (size, model_cfg.d_vq))
+    key = f"vq_{name}"
+    params[key] = {**params[key], "codebook": codes.astype(params[key]["codebook"].dtype)}
+  return params
+
+
 def make_task(cfg: TokenizerStageConfig, train: Clips) -> loop.Task:
   """The tokenizer as a ``loop.Task``: init, loss, batches, codebook bookkeeping, metrics."""
   model = dt.DynamicsTokenizer(cfg.model)
@@ -389,8 +426,11 @@ def make_task(cfg: TokenizerStageConfig, train: Clips) -> loop.Task:
   check_batch(train.pairs(np.arange(min(2, len(train))), train.pair_offsets[:1].repeat(min(2, len(train)))),
               cfg.model)
 
-  def init(rng):
-    params = model.init(rng, *tok.dummy_inputs())["params"]
+  def init(rng, batch=None):
+    k_model, k_codes = jax.random.split(rng)
+    params = model.init(k_model, *tok.dummy_inputs())["params"]
+    if batch is not None:
+      params = data_init_codebooks(cfg.model, params, batch, k_codes)
     usage = {name: jnp.full((size,), 1.0 / size, jnp.float32) for name, size in books.items()}
     return params, {"usage": usage}
 
@@ -415,7 +455,6 @@ def make_task(cfg: TokenizerStageConfig, train: Clips) -> loop.Task:
     def post_update(state, aux, rng):
       def restart(params_usage):
         params, usage = params_usage
-        params = jax.tree.map(lambda x: x, params)  # shallow copy of the nested dicts
         usage, n_restarted = dict(usage), {}
         for i, name in enumerate(books):
           key = f"vq_{name}"
@@ -449,10 +488,13 @@ def make_task(cfg: TokenizerStageConfig, train: Clips) -> loop.Task:
     return out
 
   loss_terms = tuple(f"loss/{t}" for t in ("mse", "perceptual", "bev_ce", "vq", "act"))
-  progress = ("loss",) + tuple(f"codes/{name}_active" for name in books)
+  progress = ("loss",) + loss_terms + tuple(f"codes/{name}_active" for name in books)
   assets = {"stage": cfg.name, "tokenizer_config": config_lib.to_dict(cfg.model),
             "stage_config": config_lib.to_dict(cfg)}
-  return loop.Task(init=init, loss=loss_fn,
+  def init_batch():  # a draw of its own (seed offset), not the first train batch
+    return train.train_batch(0, cfg.codebook.init_pairs, cfg.loop.seed + 7919)
+
+  return loop.Task(init=init, init_batch=init_batch if cfg.codebook.init == "data" else None, loss=loss_fn,
                    batch=lambda step: train.train_batch(step, cfg.loop.batch_size, cfg.loop.seed),
                    post_update=post_update, summarize=summarize, loss_terms=loss_terms,
                    progress_keys=progress, assets=assets)
@@ -479,7 +521,7 @@ OUTPUTS = ("summary.json", "figures")
 
 def main(config: TokenizerStageConfig, workdir: str, *, overwrite: bool = False,
          compare: tuple[str, ...] = ()) -> dict[str, Any]:
-  """Train (or resume) in ``workdir``, evaluate on val, write summary.json and figures; returns the summary."""
+  """Train (or resume) in ``workdir``, evaluate on val, write summary.json and figures; return the summary."""
   from dynvla_jax.stages import tokenizer_eval  # matplotlib is only needed here
 
   t_start = time.perf_counter()

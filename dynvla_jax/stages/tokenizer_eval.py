@@ -51,7 +51,8 @@ def _confusion(pred: jax.Array, target: jax.Array, c: int) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _eval_batch(module: dt.DynamicsTokenizer, params: Any, batch: Any, mask: jax.Array) -> dict[str, jax.Array]:
+def _eval_batch(module: dt.DynamicsTokenizer, params: Any, batch: Any, mask: jax.Array
+                ) -> dict[str, jax.Array]:
   """Sums over the valid (mask) examples of one padded batch, plus per-example tokens and actions."""
   c = module.config
   out, aux = module.apply({"params": params}, batch.obs_t, batch.obs_t1, batch.bev_t)
@@ -182,20 +183,35 @@ def _grid(cells: list[list[tuple[str, np.ndarray]]], path: str, title: str, cell
   plt.close(fig)
 
 
-def _decode(tok: dt.Tokenizer, params: Any, obs_t: np.ndarray, bev_t: np.ndarray, tokens: np.ndarray):
-  img, bev = tok.decode(params, obs_t, bev_t, tokens)
-  img = None if img is None else np.asarray(jnp.clip(img, -1, 1))
-  bev = None if bev is None else np.asarray(jnp.argmax(bev, axis=-1)).astype(np.uint8)
+def _pad(x: np.ndarray, size: int) -> np.ndarray:
+  """Pad the batch axis to ``size`` by repeating the last row: every figure call then has one shape
+  (the eval batch size), so encode and decode compile once for all figures."""
+  if len(x) > size:
+    raise ValueError(f"figure batch: expected at most {size} rows, got {len(x)}")
+  return np.concatenate([x, np.repeat(x[-1:], size - len(x), axis=0)]) if len(x) < size else x
+
+
+def _encode(tok: dt.Tokenizer, params: Any, obs_t: np.ndarray, obs_t1: np.ndarray, size: int) -> np.ndarray:
+  n = len(obs_t)
+  return np.asarray(tok.encode(params, _pad(obs_t, size), _pad(obs_t1, size)))[:n]
+
+
+def _decode(tok: dt.Tokenizer, params: Any, obs_t: np.ndarray, bev_t: np.ndarray, tokens: np.ndarray,
+            size: int):
+  n = len(obs_t)
+  img, bev = tok.decode(params, _pad(obs_t, size), _pad(bev_t, size), _pad(tokens, size))
+  img = None if img is None else np.asarray(jnp.clip(img, -1, 1))[:n]
+  bev = None if bev is None else np.asarray(jnp.argmax(bev, axis=-1)).astype(np.uint8)[:n]
   return img, bev
 
 
-def reconstruction_figure(tok: dt.Tokenizer, params: Any, clips: Any, path: str, rows: int) -> None:
-  c = tok.config
+def reconstruction_figure(tok: dt.Tokenizer, params: Any, clips: Any, path: str, rows: int,
+                          batch_size: int) -> None:
   clip = np.linspace(0, len(clips) - 1, rows).astype(np.int64)
   j = np.ones_like(clip)
   b = clips.pairs(clip, j)
-  tokens = np.asarray(tok.encode(params, b.obs_t, b.obs_t1))
-  img, bev = _decode(tok, params, b.obs_t, b.bev_t, tokens)
+  tokens = _encode(tok, params, b.obs_t, b.obs_t1, batch_size)
+  img, bev = _decode(tok, params, b.obs_t, b.bev_t, tokens, batch_size)
   cells = []
   for i in range(rows):
     row = [(f"O_t (clip {clip[i]})", b.obs_t[i])]
@@ -214,20 +230,21 @@ def _transfer_pairs(clips: Any) -> list[tuple[int, int]]:
   """(A, B) clip pairs with contrasting ego motion: fast vs. slow, slow vs. fast, turning vs. straight."""
   m = clips.ego_motion[:, 1]
   fast, slow = int(np.argmax(m[:, 0])), int(np.argmin(m[:, 0]))
-  turn, straight = int(np.argmax(np.abs(m[:, 2]))), int(np.argmin(np.abs(m[:, 2]) + 1e-3 * np.abs(m[:, 0] - np.median(m[:, 0]))))
+  turn = int(np.argmax(np.abs(m[:, 2])))
+  straight = int(np.argmin(np.abs(m[:, 2]) + 1e-3 * np.abs(m[:, 0] - np.median(m[:, 0]))))
   pairs = [(fast, slow), (slow, fast), (turn, straight)]
   return [(a, b) if a != b else (a, (b + 1) % len(clips)) for a, b in pairs]
 
 
-def transfer_figure(tok: dt.Tokenizer, params: Any, clips: Any, path: str) -> None:
+def transfer_figure(tok: dt.Tokenizer, params: Any, clips: Any, path: str, batch_size: int) -> None:
   c = tok.config
   pairs = _transfer_pairs(clips)
   a_idx = np.array([a for a, _ in pairs])
   b_idx = np.array([b for _, b in pairs])
   one = np.ones(len(pairs), np.int64)
   A, B = clips.pairs(a_idx, one), clips.pairs(b_idx, one)
-  ta = np.asarray(tok.encode(params, A.obs_t, A.obs_t1))
-  tb = np.asarray(tok.encode(params, B.obs_t, B.obs_t1))
+  ta = _encode(tok, params, A.obs_t, A.obs_t1, batch_size)
+  tb = _encode(tok, params, B.obs_t, B.obs_t1, batch_size)
   e = c.n_ego
   variants = {
       "B own tokens": tb,
@@ -235,7 +252,7 @@ def transfer_figure(tok: dt.Tokenizer, params: Any, clips: Any, path: str) -> No
       "B + env(A)": np.concatenate([tb[:, :e], ta[:, e:]], axis=1),
       "B + both(A)": ta,
   }
-  decoded = {k: _decode(tok, params, B.obs_t, B.bev_t, v) for k, v in variants.items()}
+  decoded = {k: _decode(tok, params, B.obs_t, B.bev_t, v, batch_size) for k, v in variants.items()}
   cells = []
   for i, (a, b) in enumerate(pairs):
     ma, mb = clips.ego_motion[a, 1], clips.ego_motion[b, 1]
@@ -279,8 +296,9 @@ def find_comparison_runs(workdir: str, explicit: tuple[str, ...] = ()) -> list[s
       continue
     try:
       other, _ = _codes_series(d)
-      if (other.get("name") == mine.get("name") and other["data"]["world_preset"] == mine["data"]["world_preset"]
-          and other["model"]["decouple"] != mine["model"]["decouple"]):
+      same_stage = other.get("name") == mine.get("name")
+      same_world = other["data"]["world_preset"] == mine["data"]["world_preset"]
+      if same_stage and same_world and other["model"]["decouple"] != mine["model"]["decouple"]:
         runs.append(d)
     except (KeyError, json.JSONDecodeError, FileNotFoundError):
       continue
@@ -334,8 +352,10 @@ def write_figures(tok: dt.Tokenizer, params: Any, clips: Any, workdir: str, conf
   fig_dir = os.path.join(workdir, "figures")
   os.makedirs(fig_dir, exist_ok=True)
   paths = {k: os.path.join(fig_dir, f"{k}.png") for k in ("reconstruction", "transfer", "codes", "losses")}
-  reconstruction_figure(tok, params, clips, paths["reconstruction"], min(config.eval.figure_examples, len(clips)))
-  transfer_figure(tok, params, clips, paths["transfer"])
+  bs = max(config.eval.batch_size, config.eval.figure_examples, 3)
+  rows = min(config.eval.figure_examples, len(clips))
+  reconstruction_figure(tok, params, clips, paths["reconstruction"], rows, bs)
+  transfer_figure(tok, params, clips, paths["transfer"], bs)
   codes_figure(workdir, paths["codes"], compare)
   losses_figure(workdir, paths["losses"])
   return paths

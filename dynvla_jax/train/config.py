@@ -96,7 +96,8 @@ class LoopConfig:
     for f in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints"):
       v = getattr(self, f)
       _check(isinstance(v, int) and v >= 1, n, f, "an int >= 1", v)
-    _check(isinstance(self.seed, int) and 0 <= self.seed < 2**31, n, "seed", "an int in [0, 2**31)", self.seed)
+    _check(isinstance(self.seed, int) and 0 <= self.seed < 2**31, n, "seed", "an int in [0, 2**31)",
+           self.seed)
 
 
 # Override machinery -----------------------------------------------------------------------------------
@@ -155,7 +156,8 @@ def _parse_value(text: str, current: Any, key: str) -> Any:
       return value
     return ast.literal_eval(text)
   except (ValueError, SyntaxError, TypeError) as e:
-    raise ValueError(f"override {key}: expected a value of type {type(current).__name__}, got {text!r}") from e
+    raise ValueError(f"override {key}: expected a value of type {type(current).__name__}, "
+                     f"got {text!r}") from e
 
 
 def _replace_path(cfg: Any, path: Sequence[str], value: Any) -> Any:

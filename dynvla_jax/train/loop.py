@@ -45,7 +45,7 @@ RESUMABLE_KEYS: tuple[str, ...] = (
 class Task:
   """What a stage plugs into ``train``."""
 
-  init: Callable[[jax.Array], tuple[Params, Any]]  # rng -> (params, extra state)
+  init: Callable[..., tuple[Params, Any]]  # rng (, init_batch) -> (params, extra state)
   loss: state_lib.LossFn  # (params, extra, batch, rng) -> (loss, {"metrics": ..., "extra": ...})
   batch: Callable[[int], Any]  # step -> host batch (numpy pytree); must depend on the step only
   post_update: state_lib.PostUpdateFn | None = None  # (state, aux, rng) -> (state, metrics)
@@ -54,6 +54,8 @@ class Task:
   progress_keys: tuple[str, ...] = ("loss",)  # shown in the progress bar
   inference_params: Callable[[state_lib.TrainState], Params] = lambda s: s.params  # the "params" item
   assets: Mapping[str, Any] = dataclasses.field(default_factory=dict)  # JSON stored with each checkpoint
+  # Optional host batch handed to ``init`` as a second (jit) argument, for data-dependent inits.
+  init_batch: Callable[[], Any] | None = None
 
 
 @dataclasses.dataclass
@@ -107,7 +109,9 @@ def train(task: Task, optim: config_lib.OptimConfig, loop: config_lib.LoopConfig
   lr = optimizer.schedule(optim, loop.steps)
   ckpt = checkpoints.Checkpointer(workdir, keep=loop.keep_checkpoints, async_save=loop.async_checkpoints)
   start = ckpt.latest_step() or 0
-  state, state_shardings = state_lib.init_train_state(task.init, tx, init_key, mesh, materialize=not start)
+  init_args = () if task.init_batch is None else (sharding.shard_batch(task.init_batch(), mesh),)
+  state, state_shardings = state_lib.init_train_state(task.init, tx, init_key, mesh, *init_args,
+                                                      materialize=not start)
   if start:
     state = ckpt.restore_state(start, state)
     if int(jax.device_get(state.step)) != start:

@@ -39,15 +39,18 @@ class TrainState:
   extra: Any  # stage-owned state that is not trained by gradients ({} if none)
 
 
-def init_train_state(init_fn: Callable[[jax.Array], tuple[Params, Any]], tx: optax.GradientTransformation,
-                     rng: jax.Array, mesh: Mesh, *, materialize: bool = True) -> tuple[Any, Any]:
+def init_train_state(init_fn: Callable[..., tuple[Params, Any]], tx: optax.GradientTransformation,
+                     rng: jax.Array, mesh: Mesh, *init_args: Any,
+                     materialize: bool = True) -> tuple[Any, Any]:
   """Build the state abstractly, derive shardings, then initialise under jit with ``out_shardings``.
 
   Args:
-    init_fn: rng -> (params, extra).
+    init_fn: (rng, *init_args) -> (params, extra).
     tx: the optimizer.
     rng: init key.
     mesh: from ``sharding.make_mesh``.
+    *init_args: extra jit arguments of ``init_fn`` (e.g. a data batch for a data-dependent init),
+      passed as arguments rather than closed over so that they never become compile-time constants.
     materialize: False returns the abstract state (ShapeDtypeStructs with shardings) without
       allocating anything, which is all a checkpoint restore needs.
 
@@ -55,20 +58,21 @@ def init_train_state(init_fn: Callable[[jax.Array], tuple[Params, Any]], tx: opt
     (state, state shardings pytree).
   """
 
-  def init(rng):
-    params, extra = init_fn(rng)
+  def init(rng, *args):
+    params, extra = init_fn(rng, *args)
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), extra=extra)
 
-  abstract = jax.eval_shape(init, rng)
+  abstract = jax.eval_shape(init, rng, *init_args)
   shardings = sharding.state_shardings(abstract, mesh)
   if not materialize:
     return abstract_state(abstract, shardings), shardings
-  return jax.jit(init, out_shardings=shardings)(rng), shardings
+  return jax.jit(init, out_shardings=shardings)(rng, *init_args), shardings
 
 
 def abstract_state(state_or_shape: Any, shardings: Any) -> Any:
   """ShapeDtypeStructs carrying shardings (what a checkpoint restore needs)."""
-  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), state_or_shape, shardings)
+  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), state_or_shape,
+                      shardings)
 
 
 def _global_norm(tree: Any) -> jax.Array:
@@ -80,7 +84,8 @@ def _global_norm(tree: Any) -> jax.Array:
 
 def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation,
                     lr_schedule: optax.Schedule | None = None,
-                    post_update: PostUpdateFn | None = None) -> Callable[[TrainState, Any, jax.Array], tuple[TrainState, dict]]:
+                    post_update: PostUpdateFn | None = None
+                    ) -> Callable[[TrainState, Any, jax.Array], tuple[TrainState, dict]]:
   """The pure train step ``(state, batch, rng) -> (new state, metrics)``.
 
   ``metrics`` holds the loss function's metrics plus ``loss``, ``grad_norm``, ``param_norm``,

@@ -13,8 +13,8 @@ TINY = dict(image_size=(16, 32), bev_size=(16, 16), patch_size=8, bev_patch_size
 
 def _inputs(b=3, seed=0):
   rs = np.random.default_rng(seed)
-  img = lambda: rs.integers(0, 256, (b, 16, 32, 3), dtype=np.uint8)
-  return img(), img(), rs.integers(0, 6, (b, 16, 16), dtype=np.uint8)
+  o_t, o_t1 = (rs.integers(0, 256, (b, 16, 32, 3), dtype=np.uint8) for _ in range(2))
+  return o_t, o_t1, rs.integers(0, 6, (b, 16, 16), dtype=np.uint8)
 
 
 @pytest.fixture(scope="module")
@@ -24,15 +24,20 @@ def default():
 
 
 @pytest.mark.parametrize("switch", [{}, {"decouple": False}, {"image_branch": False}, {"bev_branch": False},
-                                    {"n_ego": 2, "n_env": 6, "m_ego": 8, "m_env": 32}])
+                                    {"n_ego": 2, "n_env": 6, "m_ego": 8, "m_env": 32}, {"dec_patch_size": 4}])
 def test_shapes_for_each_ablation(switch):
   # Shapes by tracing only (jax.eval_shape): no compilation, so every switch costs milliseconds.
   cfg = dt.TokenizerConfig(**{**TINY, **switch})
   tok, m = dt.Tokenizer(cfg), dt.DynamicsTokenizer(cfg)
   o_t, o_t1, bev = _inputs()
   params = jax.eval_shape(lambda: m.init(jax.random.key(0), o_t, o_t1, bev)["params"])
-  enc = lambda p, a, b: m.apply({"params": p}, a, b, method=m.encode)
-  dec = lambda p, a, b, t: m.apply({"params": p}, a, b, t, method=m.decode)
+
+  def enc(p, a, b):
+    return m.apply({"params": p}, a, b, method=m.encode)
+
+  def dec(p, a, b, t):
+    return m.apply({"params": p}, a, b, t, method=m.decode)
+
   tokens = jax.eval_shape(enc, params, o_t, o_t1)
   assert tokens.shape == (3, cfg.num_tokens) and tokens.dtype == jnp.int32
   img, logits = jax.eval_shape(dec, params, o_t, bev, tokens)
@@ -138,4 +143,5 @@ def test_paper_variant_matches_appendix_b():
   v = dt.VARIANTS["paper"]
   assert (v["hidden"], v["enc_layers"], v["dec_layers"]) == (1024, 12, 8)
   c = dt.TokenizerConfig()
-  assert (c.n_ego, c.n_env, c.m_ego, c.m_env, c.d_vq, c.num_tokens, c.vocab_size) == (4, 4, 64, 64, 32, 8, 128)
+  layout = (c.n_ego, c.n_env, c.m_ego, c.m_env, c.d_vq, c.num_tokens, c.vocab_size)
+  assert layout == (4, 4, 64, 64, 32, 8, 128)

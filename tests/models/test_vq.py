@@ -55,7 +55,8 @@ def test_usage_stats():
   stats = vq.usage_stats(jnp.array([[0, 0], [1, 3]]), num_codes=4)
   np.testing.assert_array_equal(stats["counts"], [2, 1, 0, 1])
   assert int(stats["active_codes"]) == 3
-  np.testing.assert_allclose(stats["perplexity"], np.exp(-(0.5 * np.log(0.5) + 2 * 0.25 * np.log(0.25))), rtol=1e-6)
+  entropy = -(0.5 * np.log(0.5) + 2 * 0.25 * np.log(0.25))
+  np.testing.assert_allclose(stats["perplexity"], np.exp(entropy), rtol=1e-6)
   one = vq.stats_from_counts(jnp.array([0.0, 5.0, 0.0]))
   assert int(one["active_codes"]) == 1 and float(one["perplexity"]) == pytest.approx(1.0)
 

@@ -21,7 +21,8 @@ def test_override_dotted_and_leaf_keys_with_type_parsing():
 
 
 def test_unknown_key_names_the_valid_ones():
-  with pytest.raises(ValueError, match=r"unknown config key 'hiden'.*did you mean.*valid keys: \[.*'model.hidden'"):
+  pattern = r"unknown config key 'hiden'.*did you mean.*valid keys: .*'model.hidden"
+  with pytest.raises(ValueError, match=pattern):
     stage.get_config("tiny", hiden="3")
 
 
@@ -51,7 +52,8 @@ def test_presets_registry():
   m, o, lp = paper.model, paper.optim, paper.loop
   assert (m.hidden, m.enc_layers, m.dec_layers, lp.batch_size, lp.steps) == (1024, 12, 8, 32, 200_000)
   assert (o.peak_lr, o.warmup_steps, o.b1, o.b2) == (1e-4, 1000, 0.9, 0.95)
-  assert (paper.loss.mse, paper.loss.perceptual, paper.loss.bev, paper.loss.vq, paper.loss.act) == (1, 1, 0.1, 1, 1)
+  weights = (paper.loss.mse, paper.loss.perceptual, paper.loss.bev, paper.loss.vq, paper.loss.act)
+  assert weights == (1, 1, 0.1, 1, 1)
   with pytest.raises(ValueError, match="did you mean"):
     stage.PRESETS.get("smal")
   with pytest.raises(ValueError, match="registered twice"):
