@@ -40,6 +40,7 @@ from dynvla_jax.models import vq as vq_lib
 from dynvla_jax.train import checkpoints
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.train import loop
+from dynvla_jax.train import metrics as metrics_lib
 from dynvla_jax.world import config as wconfig
 from dynvla_jax.world import schema
 
@@ -537,8 +538,9 @@ def main(config: TokenizerStageConfig, workdir: str, *, overwrite: bool = False,
 
   tok, params = load(workdir)
   summary = tokenizer_eval.evaluate(tok, params, val, config.eval)
-  rows = result.rows
-  rates = [r["steps_per_sec"] for r in rows if np.isfinite(r.get("steps_per_sec", np.nan))]
+  rows = metrics_lib.read(os.path.join(workdir, metrics_lib.METRICS_FILE))  # the whole run, all reruns
+  rates = [r["steps_per_sec"] for r in rows if isinstance(r.get("steps_per_sec"), (int, float))
+           and np.isfinite(r["steps_per_sec"])]
   summary["training"] = {
       "steps": config.loop.steps, "resumed_from": result.start_step, "num_traces": result.num_traces,
       "first_step_seconds": result.first_step_seconds,
