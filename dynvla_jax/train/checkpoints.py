@@ -16,6 +16,7 @@ checks their tree structure, shapes and dtypes against what the caller's model e
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Any
 
@@ -89,8 +90,9 @@ def check_tree_match(expected: Any, got: Any, what: str = "params") -> None:
     raise ValueError(f"{what} do not match the model: {shown}")
 
 
-def load_assets(workdir: str, step: int | None = None) -> tuple[dict[str, Any], int]:
-  """The JSON assets of a checkpoint (default: the latest): ``(assets, step)``."""
+@contextlib.contextmanager
+def _open_for_reading(workdir: str, step: int | None):
+  """A read-only manager over ``workdir``'s checkpoints and the step to read (default: the latest)."""
   directory = os.path.abspath(os.path.join(workdir, CHECKPOINT_DIR))
   if not os.path.isdir(directory):
     raise FileNotFoundError(f"no checkpoints under {directory}")
@@ -98,6 +100,12 @@ def load_assets(workdir: str, step: int | None = None) -> tuple[dict[str, Any], 
     step = manager.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no complete checkpoint under {directory}")
+    yield manager, step, directory
+
+
+def load_assets(workdir: str, step: int | None = None) -> tuple[dict[str, Any], int]:
+  """The JSON assets of a checkpoint (default: the latest): ``(assets, step)``."""
+  with _open_for_reading(workdir, step) as (manager, step, directory):
     return manager.restore(step, args=ocp.args.Composite(assets=ocp.args.JsonRestore())).assets, step
 
 
@@ -111,13 +119,7 @@ def load_params(workdir: str, expected: Any | None = None, step: int | None = No
       validate against; without it the stored tree is returned as is.
     step: which checkpoint (default: the latest).
   """
-  directory = os.path.abspath(os.path.join(workdir, CHECKPOINT_DIR))
-  if not os.path.isdir(directory):
-    raise FileNotFoundError(f"no checkpoints under {directory}")
-  with ocp.CheckpointManager(directory, item_handlers=_handlers(), options=_READ_ONLY) as manager:
-    step = manager.latest_step() if step is None else step
-    if step is None:
-      raise FileNotFoundError(f"no complete checkpoint under {directory}")
+  with _open_for_reading(workdir, step) as (manager, step, directory):
     stored = manager.item_metadata(step)["params"]
     stored = getattr(stored, "tree", stored)
     if expected is not None:
