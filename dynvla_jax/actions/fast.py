@@ -314,6 +314,16 @@ class FastTokenizer:
       self._token_sym[i, :len(codes)] = codes
     self._fingerprint: str | None = None
 
+  @property
+  def token_lengths(self) -> np.ndarray:
+    """Symbols held by each BPE id, int64 [num_tokens] (what constrained decoding counts)."""
+    return self._token_len.copy()
+
+  @property
+  def token_symbols(self) -> np.ndarray:
+    """Each BPE id's symbol integers, int64 [num_tokens, width], -1 padded (the decode table)."""
+    return self._token_sym.copy()
+
   # -- numeric path -------------------------------------------------------------------------------
 
   def _coefficients(self, traj: np.ndarray) -> np.ndarray:

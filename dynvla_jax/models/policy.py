@@ -1,0 +1,262 @@
+"""The DynVLA policy: a prefix-LM transformer over the driving context, with a KV cache (Sec. 3.2).
+
+The paper fine-tunes EMU3 (a decoder-only multimodal LM); here the same interface is a transformer
+trained from scratch on the world, sized by ``VARIANTS``. One sequence per example:
+
+    prefix  = [image patches of O_{t-1}, O_t (frame + patch position embeddings),
+               ego state S_t (one token, an MLP of the normalised state),
+               instruction words T_t (token + position embeddings), BOS]          P tokens
+    targets = y_0 .. y_{L-1}  (``policy.vocab``: [BOD, D.., EOD, BOA, A.., EOA])
+
+The prefix attends bidirectionally inside itself; target positions attend to the whole prefix and
+causally to earlier targets (a prefix-LM mask: position i sees j iff j < P or j <= i). The output at
+the BOS position predicts y_0 and the output at y_i predicts y_{i+1}.
+
+Because no prefix position ever attends to a target, the prefix keys / values do not depend on what
+is generated: ``prefill`` computes them once (and a GRPO group shares them), then ``step`` appends one
+token at a time into a fixed-size cache [B, P + L, H, K] (``lax.dynamic_update_slice`` at a traced
+index, so the whole decode loop is one compiled ``while_loop``).
+
+Letters: B batch, F frames, N patches per frame, P prefix length, L target length, S query length,
+T key length (cache), D width, H heads, K head width, V vocabulary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from dynvla_jax.models import layers
+
+Params = Any
+Cache = tuple[tuple[jax.Array, jax.Array], ...]  # per layer (keys, values) [B, T, H, K]
+
+# Width, depth, heads, MLP width. "paper" is an EMU3-8B-sized decoder (Llama-style 8B: 4096 x 32).
+VARIANTS: dict[str, dict[str, int]] = {
+    "mu": dict(hidden=64, depth=2, num_heads=2, mlp_dim=128),
+    "S": dict(hidden=192, depth=4, num_heads=3, mlp_dim=768),
+    "M": dict(hidden=256, depth=6, num_heads=4, mlp_dim=1024),
+    "B": dict(hidden=768, depth=12, num_heads=12, mlp_dim=3072),
+    "paper": dict(hidden=4096, depth=32, num_heads=32, mlp_dim=14336),
+}
+
+
+def _check(cond: bool, field: str, allowed: str, got: Any) -> None:
+  if not cond:
+    raise ValueError(f"PolicyConfig.{field}: expected {allowed}, got {got!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+  """Hyperparameters of the policy. ``vocab_size`` and ``max_len`` come from ``policy.vocab.Vocab``."""
+
+  image_size: tuple[int, int] = (64, 128)  # (H, W) of the camera frames
+  patch_size: int = 16  # ViT patch side
+  num_frames: int = 2  # O_{t-1}, O_t (paper: the current and the previous frame)
+  text_len: int = 11  # instruction words + BOS
+  ego_state_dim: int = 5  # (vx, vy, ax, ay, yaw_rate)
+  # The ego state is divided by these before its MLP: typical magnitudes of (vx m/s, vy m/s, ax m/s^2,
+  # ay m/s^2, yaw rate rad/s) in the world, so every input is O(1).
+  ego_scale: tuple[float, ...] = (10.0, 0.5, 2.0, 1.0, 0.3)
+  vocab_size: int = 1200  # V
+  max_len: int = 44  # L, the target length
+  hidden: int = 192
+  depth: int = 4
+  num_heads: int = 3
+  mlp_dim: int = 768
+  dtype: str = "float32"  # compute dtype ("bfloat16" on accelerators); params and logits stay float32
+  remat: bool = False  # rematerialise blocks in the backward pass
+
+  def __post_init__(self):
+    h, w = self.image_size
+    _check(h % self.patch_size == 0 and w % self.patch_size == 0, "patch_size",
+           f"a divisor of both image sides {self.image_size}", self.patch_size)
+    for f in ("num_frames", "text_len", "ego_state_dim", "vocab_size", "max_len", "hidden", "depth",
+              "num_heads", "mlp_dim"):
+      v = getattr(self, f)
+      _check(isinstance(v, int) and v >= 1, f, "an int >= 1", v)
+    _check(self.hidden % self.num_heads == 0, "num_heads", f"a divisor of hidden={self.hidden}",
+           self.num_heads)
+    _check(len(self.ego_scale) == self.ego_state_dim and all(s > 0 for s in self.ego_scale), "ego_scale",
+           f"{self.ego_state_dim} positive floats", self.ego_scale)
+    _check(self.dtype in ("float32", "bfloat16"), "dtype", "'float32' or 'bfloat16'", self.dtype)
+
+  @property
+  def num_patches(self) -> int:
+    """Patches per frame, N."""
+    return (self.image_size[0] // self.patch_size) * (self.image_size[1] // self.patch_size)
+
+  @property
+  def prefix_len(self) -> int:
+    """P = F * N image patches + 1 ego token + instruction words + BOS."""
+    return self.num_frames * self.num_patches + 1 + self.text_len
+
+  @property
+  def cache_len(self) -> int:
+    """T = P + L: room for the prefix and every target token."""
+    return self.prefix_len + self.max_len
+
+  def num_params_estimate(self) -> int:
+    """Matmul parameters of the blocks (for FLOP counts): 4 D^2 attention + 2 D F MLP per layer."""
+    return self.depth * (4 * self.hidden ** 2 + 2 * self.hidden * self.mlp_dim)
+
+
+def prefix_lm_mask(prefix_len: int, length: int) -> jax.Array:
+  """Bool [length, length]: query i attends key j iff j < prefix_len or j <= i."""
+  i = jnp.arange(length)[:, None]
+  j = jnp.arange(length)[None, :]
+  return (j < prefix_len) | (j <= i)
+
+
+class CachedAttention(nn.Module):
+  """Multi-head attention with a fused QKV projection, an explicit mask and an optional KV cache."""
+
+  num_heads: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, mask: jax.Array, cache: tuple[jax.Array, jax.Array] | None = None,
+               index: jax.Array | None = None) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """x [B, S, D], mask bool broadcastable to [B, S, T] -> (out [B, S, D], (keys, values) [B, T, H, K]).
+
+    Without ``cache`` the keys are this call's own (T = S). With it, this call's keys / values are
+    written into the cache at ``index`` (an int scalar, traced) and the queries attend to the cache.
+    """
+    b, s, d = x.shape
+    k_dim = d // self.num_heads
+    qkv = nn.DenseGeneral((3, self.num_heads, k_dim), dtype=self.dtype,
+                          kernel_init=nn.initializers.xavier_uniform(), name="qkv")(x)  # [B, S, 3, H, K]
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    if cache is not None:
+      ck, cv = cache
+      k = jax.lax.dynamic_update_slice(ck, k.astype(ck.dtype), (0, index, 0, 0))
+      v = jax.lax.dynamic_update_slice(cv, v.astype(cv.dtype), (0, index, 0, 0))
+    logits = jnp.einsum("bshk,bthk->bhst", q, k) / jnp.sqrt(k_dim).astype(q.dtype)
+    logits = jnp.where(mask[:, None] if mask.ndim == 3 else mask, logits.astype(jnp.float32), -1e9)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)  # fp32 softmax whatever the compute dtype
+    out = jnp.einsum("bhst,bthk->bshk", probs, v)
+    out = nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, kernel_init=nn.initializers.xavier_uniform(),
+                          name="out")(out)
+    return out, (k, v)
+
+
+class CachedBlock(nn.Module):
+  """Pre-LayerNorm block over ``CachedAttention`` and ``layers.MlpBlock``."""
+
+  num_heads: int
+  mlp_dim: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, mask, cache=None, index=None):
+    y = nn.LayerNorm(dtype=self.dtype, name="ln1")(x)
+    y, kv = CachedAttention(self.num_heads, dtype=self.dtype, name="attn")(y, mask, cache, index)
+    x = x + y
+    y = nn.LayerNorm(dtype=self.dtype, name="ln2")(x)
+    return x + layers.MlpBlock(self.mlp_dim, dtype=self.dtype, name="mlp")(y), kv
+
+
+class Policy(nn.Module):
+  """The prefix-LM policy. Methods: ``__call__`` (teacher forcing), ``prefill`` and ``step`` (decoding)."""
+
+  config: PolicyConfig
+
+  def setup(self):
+    c = self.config
+    dt = jnp.dtype(c.dtype)
+    init = nn.initializers.normal(0.02)
+    self.patch_embed = nn.Dense(c.hidden, dtype=dt, name="patch_embed")
+    self.frame_embedding = self.param("frame_embedding", init, (c.num_frames, c.hidden))
+    self.patch_pos_embedding = self.param("patch_pos_embedding", init, (c.num_patches, c.hidden))
+    self.token_embed = nn.Embed(c.vocab_size, c.hidden, embedding_init=init, name="token_embed")
+    self.text_pos_embedding = self.param("text_pos_embedding", init, (c.text_len, c.hidden))
+    self.target_pos_embedding = self.param("target_pos_embedding", init, (c.max_len, c.hidden))
+    self.ego_fc1 = nn.Dense(c.hidden, dtype=dt, name="ego_fc1")
+    self.ego_fc2 = nn.Dense(c.hidden, dtype=dt, name="ego_fc2")
+    block = nn.remat(CachedBlock) if c.remat else CachedBlock
+    self.blocks = [block(c.num_heads, c.mlp_dim, dtype=dt, name=f"block{i}") for i in range(c.depth)]
+    self.ln_final = nn.LayerNorm(dtype=dt, name="ln_final")
+    self.head = nn.Dense(c.vocab_size, dtype=dt, name="head")
+
+  # Embeddings --------------------------------------------------------------------------------------
+  def embed_prefix(self, images: jax.Array, text: jax.Array, ego_state: jax.Array) -> jax.Array:
+    """images uint8 [B, F, H, W, 3], text global ids [B, text_len] (ending in BOS), ego [B, 5] -> [B, P, D]."""
+    c = self.config
+    dt = jnp.dtype(c.dtype)
+    b, f = images.shape[:2]
+    x = images.astype(dt) / 127.5 - 1.0 if images.dtype == jnp.uint8 else images.astype(dt)
+    patches = layers.patchify(x.reshape((b * f,) + x.shape[2:]), c.patch_size)  # [B F, N, P P 3]
+    img = self.patch_embed(patches).reshape(b, f, c.num_patches, c.hidden)
+    img = img + self.frame_embedding.astype(dt)[None, :, None] + self.patch_pos_embedding.astype(dt)[None, None]
+    ego = ego_state.astype(jnp.float32) / jnp.asarray(c.ego_scale, jnp.float32)
+    ego = self.ego_fc2(nn.gelu(self.ego_fc1(ego.astype(dt)), approximate=True))[:, None]  # [B, 1, D]
+    txt = self.token_embed(text).astype(dt) + self.text_pos_embedding.astype(dt)[None]
+    return jnp.concatenate([img.reshape(b, f * c.num_patches, c.hidden), ego, txt], axis=1)
+
+  def embed_targets(self, tokens: jax.Array, positions: jax.Array) -> jax.Array:
+    """Target ids [B, S] at target positions [S] -> [B, S, D]."""
+    dt = jnp.dtype(self.config.dtype)
+    return self.token_embed(tokens).astype(dt) + self.target_pos_embedding.astype(dt)[positions][None]
+
+  def _logits(self, h: jax.Array) -> jax.Array:
+    return self.head(self.ln_final(h)).astype(jnp.float32)
+
+  # Teacher forcing ---------------------------------------------------------------------------------
+  def __call__(self, images: jax.Array, text: jax.Array, ego_state: jax.Array, targets: jax.Array
+               ) -> jax.Array:
+    """Logits [B, L, V] (float32) predicting ``targets`` [B, L] from the prefix and targets[:, :-1]."""
+    c = self.config
+    length = targets.shape[1]
+    x = jnp.concatenate([self.embed_prefix(images, text, ego_state),
+                         self.embed_targets(targets[:, :-1], jnp.arange(length - 1))], axis=1)
+    mask = prefix_lm_mask(c.prefix_len, x.shape[1])[None]
+    for blk in self.blocks:
+      x, _ = blk(x, mask)
+    return self._logits(x[:, c.prefix_len - 1:])
+
+  # Decoding ----------------------------------------------------------------------------------------
+  def prefill(self, images: jax.Array, text: jax.Array, ego_state: jax.Array) -> tuple[jax.Array, Cache]:
+    """Run the prefix once: (logits [B, V] for y_0, cache with keys/values of positions 0 .. P-1)."""
+    c = self.config
+    x = self.embed_prefix(images, text, ego_state)
+    mask = jnp.ones((1, c.prefix_len, c.prefix_len), bool)
+    pad = ((0, 0), (0, c.max_len), (0, 0), (0, 0))
+    cache = []
+    for blk in self.blocks:
+      x, (k, v) = blk(x, mask)
+      cache.append((jnp.pad(k, pad), jnp.pad(v, pad)))
+    return self._logits(x[:, -1]), tuple(cache)
+
+  def step(self, token: jax.Array, position: jax.Array, cache: Cache) -> tuple[jax.Array, Cache]:
+    """Feed y_position (ids [B]) -> (logits [B, V] for y_{position+1}, the updated cache)."""
+    c = self.config
+    index = c.prefix_len + position
+    x = self.embed_targets(token[:, None], jnp.reshape(position, (1,)))
+    mask = (jnp.arange(c.cache_len) <= index)[None, None]  # [1, 1, T]
+    new_cache = []
+    for blk, kv in zip(self.blocks, cache):
+      x, kv = blk(x, mask, kv, index)
+      new_cache.append(kv)
+    return self._logits(x[:, 0]), tuple(new_cache)
+
+
+def dummy_inputs(config: PolicyConfig, batch: int = 1) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+  """Zero inputs of the right shapes for ``init`` / ``eval_shape``."""
+  h, w = config.image_size
+  return (jnp.zeros((batch, config.num_frames, h, w, 3), jnp.uint8),
+          jnp.zeros((batch, config.text_len), jnp.int32),
+          jnp.zeros((batch, config.ego_state_dim), jnp.float32),
+          jnp.zeros((batch, config.max_len), jnp.int32))
+
+
+def init(config: PolicyConfig, rng: jax.Array) -> Params:
+  """Fresh parameters (traceable: the train loop calls it under jit / eval_shape)."""
+  return Policy(config).init(rng, *dummy_inputs(config))["params"]
+
+
+def abstract_params(config: PolicyConfig) -> Params:
+  return jax.eval_shape(lambda: init(config, jax.random.key(0)))

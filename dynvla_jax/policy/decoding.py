@@ -1,0 +1,177 @@
+"""Autoregressive generation for the policy: KV-cache decoding in one compiled loop (DynVLA Sec. 3.2).
+
+``generate`` prefills the context once (``Policy.prefill``), then emits one token per iteration of a
+``lax.while_loop`` (``Policy.step`` writes that token's keys / values into a fixed-size cache) until
+every sequence has produced EOA or ``vocab.max_len`` tokens. Greedy (temperature 0) or sampling with
+temperature, top-k and top-p; optional constrained decoding masks every id the format does not allow
+at that position (``Vocab.allowed_next``, including the exact FAST symbol count, so a constrained
+sequence always decodes).
+
+``generate_group`` draws G samples per context for GRPO: the prefill runs once per context and the
+decode loop is ``jax.vmap``-ed over G keys with the prefix cache shared (broadcast) across the group.
+``generate_recompute`` is the reference without a cache (the whole sequence re-run for every token):
+the KV-cache decoder must equal it token for token under greedy decoding (tested), and the benchmark
+measures the speed-up.
+
+Log-probs: ``logps[b, i]`` is log pi(y_i | prefix, y_<i) under the model's own distribution
+(temperature 1, no mask), i.e. exactly what a training step recomputes from the same params, which is
+what GRPO's importance ratio needs. Tokens after EOA are PAD with log-prob 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dynvla_jax.models import policy as policy_lib
+from dynvla_jax.policy import vocab as vocab_lib
+
+NEG_INF = -1e9
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeConfig:
+  """How tokens are chosen."""
+
+  temperature: float = 0.0  # 0 = greedy (argmax); > 0 samples from softmax(logits / temperature)
+  top_k: int = 0  # keep the k most likely ids before sampling (0 = all)
+  top_p: float = 1.0  # nucleus: keep the smallest set of ids whose probability reaches top_p
+  constrained: bool = False  # mask the ids the format does not admit at each position
+
+  def __post_init__(self):
+    if not 0.0 <= self.temperature <= 10.0:
+      raise ValueError(f"DecodeConfig.temperature: expected a float in [0, 10], got {self.temperature!r}")
+    if not isinstance(self.top_k, int) or self.top_k < 0:
+      raise ValueError(f"DecodeConfig.top_k: expected an int >= 0, got {self.top_k!r}")
+    if not 0.0 < self.top_p <= 1.0:
+      raise ValueError(f"DecodeConfig.top_p: expected a float in (0, 1], got {self.top_p!r}")
+
+
+@struct.dataclass
+class Generation:
+  """Generated sequences (leading dims [B] or [B, G])."""
+
+  tokens: jax.Array  # int32 [..., L] y, PAD after EOA
+  logps: jax.Array  # float32 [..., L] log pi(y_i | ...), 0 after EOA
+  length: jax.Array  # int32 [...] tokens up to and including EOA (L if none)
+
+
+def choose(logits: jax.Array, key: jax.Array, config: DecodeConfig) -> jax.Array:
+  """One id per row of logits [B, V] (already masked) by ``config``'s rule."""
+  if config.temperature == 0.0:
+    return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+  logits = logits / config.temperature
+  if config.top_k:
+    kth = jax.lax.top_k(logits, config.top_k)[0][:, -1:]
+    logits = jnp.where(logits < kth, NEG_INF, logits)
+  if config.top_p < 1.0:
+    order = jnp.argsort(-logits, axis=-1)
+    sorted_logits = jnp.take_along_axis(logits, order, axis=-1)
+    probs = jax.nn.softmax(sorted_logits, axis=-1)
+    before = jnp.cumsum(probs, axis=-1) - probs  # mass of strictly more likely ids
+    keep_sorted = before < config.top_p  # always keeps the most likely id
+    keep = jnp.zeros_like(keep_sorted).at[jnp.arange(logits.shape[0])[:, None], order].set(keep_sorted)
+    logits = jnp.where(keep, logits, NEG_INF)
+  return jax.random.categorical(key, logits, axis=-1).astype(jnp.int32)
+
+
+def _select(logits, position, remaining, done, key, vocab, config):
+  """The next token of every row, its model log-prob, and the updated bookkeeping."""
+  logp_all = jax.nn.log_softmax(logits, axis=-1)
+  masked = logits
+  if config.constrained:
+    masked = jnp.where(vocab.allowed_next(position, remaining), logits, NEG_INF)
+  token = choose(masked, key, config)
+  token = jnp.where(done, vocab_lib.PAD, token)
+  logp = jnp.where(done, 0.0, jnp.take_along_axis(logp_all, token[:, None], axis=-1)[:, 0])
+  symbols = jnp.asarray(vocab.symbols_per_id())[token]
+  remaining = remaining - jnp.where(done, 0, symbols)
+  return token, logp, remaining, done | (token == vocab_lib.EOA)
+
+
+def decode_from_cache(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, logits: jax.Array,
+                      cache: policy_lib.Cache, key: jax.Array, config: DecodeConfig) -> Generation:
+  """The decode loop from prefill outputs (logits [B, V] for y_0, cache): traceable, vmappable over key."""
+  b = logits.shape[0]
+  length = vocab.max_len
+
+  def cond(carry):
+    i, _, _, _, _, done, _ = carry
+    return (i < length) & ~jnp.all(done)
+
+  def body(carry):
+    i, logits, cache, tokens, logps, done, remaining = carry
+    token, logp, remaining, done = _select(logits, i, remaining, done, jax.random.fold_in(key, i), vocab,
+                                           config)
+    tokens = jax.lax.dynamic_update_slice(tokens, token[:, None], (0, i))
+    logps = jax.lax.dynamic_update_slice(logps, logp[:, None], (0, i))
+    logits, cache = model.apply({"params": params}, token, i, cache, method=policy_lib.Policy.step)
+    return i + 1, logits, cache, tokens, logps, done, remaining
+
+  carry = (jnp.zeros((), jnp.int32), logits, cache, jnp.full((b, length), vocab_lib.PAD, jnp.int32),
+           jnp.zeros((b, length), jnp.float32), jnp.zeros(b, bool),
+           jnp.full(b, vocab.num_symbols, jnp.int32))
+  _, _, _, tokens, logps, _, _ = jax.lax.while_loop(cond, body, carry)
+  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens))
+
+
+def sequence_length(tokens: jax.Array) -> jax.Array:
+  """Tokens up to and including the first EOA (L if there is none)."""
+  is_eoa = tokens == vocab_lib.EOA
+  first = jnp.argmax(is_eoa, axis=-1)
+  return jnp.where(jnp.any(is_eoa, axis=-1), first + 1, tokens.shape[-1]).astype(jnp.int32)
+
+
+def generate(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, images: jax.Array,
+             text: jax.Array, ego_state: jax.Array, key: jax.Array, config: DecodeConfig) -> Generation:
+  """KV-cache decoding for a batch of contexts -> ``Generation`` [B, L] (traceable; jit the caller)."""
+  logits, cache = model.apply({"params": params}, images, text, ego_state, method=policy_lib.Policy.prefill)
+  return decode_from_cache(model, params, vocab, logits, cache, key, config)
+
+
+def generate_group(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, images: jax.Array,
+                   text: jax.Array, ego_state: jax.Array, keys: jax.Array, config: DecodeConfig
+                   ) -> Generation:
+  """G samples per context (keys [G]): one prefill, the loop vmapped over G -> ``Generation`` [B, G, L]."""
+  logits, cache = model.apply({"params": params}, images, text, ego_state, method=policy_lib.Policy.prefill)
+  group = jax.vmap(lambda k: decode_from_cache(model, params, vocab, logits, cache, k, config))(keys)
+  return jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), group)  # [G, B, ...] -> [B, G, ...]
+
+
+def generate_recompute(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, images: jax.Array,
+                       text: jax.Array, ego_state: jax.Array, key: jax.Array, config: DecodeConfig
+                       ) -> Generation:
+  """The no-cache reference: re-run the whole (prefix + targets) sequence for every new token."""
+  b = images.shape[0]
+  length = vocab.max_len
+
+  def cond(carry):
+    i, _, _, done, _ = carry
+    return (i < length) & ~jnp.all(done)
+
+  def body(carry):
+    i, tokens, logps, done, remaining = carry
+    logits = model.apply({"params": params}, images, text, ego_state, tokens)  # [B, L, V]
+    logits_i = jax.lax.dynamic_index_in_dim(logits, i, axis=1, keepdims=False)
+    token, logp, remaining, done = _select(logits_i, i, remaining, done, jax.random.fold_in(key, i), vocab,
+                                           config)
+    tokens = jax.lax.dynamic_update_slice(tokens, token[:, None], (0, i))
+    logps = jax.lax.dynamic_update_slice(logps, logp[:, None], (0, i))
+    return i + 1, tokens, logps, done, remaining
+
+  carry = (jnp.zeros((), jnp.int32), jnp.full((b, length), vocab_lib.PAD, jnp.int32),
+           jnp.zeros((b, length), jnp.float32), jnp.zeros(b, bool), jnp.full(b, vocab.num_symbols, jnp.int32))
+  _, tokens, logps, _, _ = jax.lax.while_loop(cond, body, carry)
+  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens))
+
+
+def sequence_logps(model: policy_lib.Policy, params: Any, images: jax.Array, text: jax.Array,
+                   ego_state: jax.Array, tokens: jax.Array) -> jax.Array:
+  """Teacher-forced log pi(y_i | ...) [B, L] of given sequences (what GRPO's ratio recomputes)."""
+  logits = model.apply({"params": params}, images, text, ego_state, tokens)
+  logp = jax.nn.log_softmax(logits, axis=-1)
+  return jnp.take_along_axis(logp, tokens[..., None], axis=-1)[..., 0]

@@ -1,0 +1,121 @@
+"""The planner: ``plan(observation) -> trajectory``, the one object evaluation and closed loop call.
+
+A ``Planner`` binds trained policy params, the vocabulary layout, the FAST decode tables and a
+``DecodeConfig`` into one jit-compiled function: context -> KV-cache generation -> format check
+(``Vocab.parse``) -> FAST decode in JAX (``actions.fast_jax``). Nothing in it raises on a bad model
+output: a sequence that breaks the format, or whose FAST ids do not decode, gets ``valid = False``
+and the documented fallback trajectory (all zeros: stay at the current pose, as FAST's own decoder
+returns), which the PDM Score then scores like any other plan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dynvla_jax.actions import fast_jax
+from dynvla_jax.models import policy as policy_lib
+from dynvla_jax.policy import decoding
+from dynvla_jax.policy import vocab as vocab_lib
+
+
+@struct.dataclass
+class Observation:
+  """What the policy reads at time t (c_t in the paper)."""
+
+  images: Any  # uint8 [B, 2, H, W, 3]  O_{t-1}, O_t
+  instruction: Any  # int32 [B, L_words] world word ids (world.text), 0-padded
+  ego_state: Any  # float32 [B, 5]     (vx, vy, ax, ay, yaw_rate)
+
+  @classmethod
+  def from_sample(cls, sample: Any) -> "Observation":
+    """The context of a (batched) world ``Sample``: image frames 0 and 1 are O_{t-1} and O_t."""
+    return cls(images=np.asarray(sample.images)[:, :2], instruction=np.asarray(sample.instruction, np.int32),
+               ego_state=np.asarray(sample.ego_state, np.float32))
+
+
+def text_ids(vocab: vocab_lib.Vocab, instruction: jax.Array) -> jax.Array:
+  """World word ids [B, W] -> policy ids [B, W + 1]: words shifted into the word range, then BOS."""
+  words = jnp.asarray(instruction, jnp.int32) + vocab.word_offset
+  bos = jnp.full(words.shape[:-1] + (1,), vocab_lib.BOS, jnp.int32)
+  return jnp.concatenate([words, bos], axis=-1)
+
+
+@struct.dataclass
+class Plan:
+  """The planner's output (leading dims [B], or [B, G] for groups)."""
+
+  trajectory: Any  # float32 [..., 8, 3] decoded plan, or the fallback (zeros) where invalid
+  valid: Any  # bool [...] well-formed sequence whose FAST ids decode
+  valid_format: Any  # bool [...] the format alone
+  tokens: Any  # int32 [..., L]
+  logps: Any  # float32 [..., L]
+  length: Any  # int32 [...]
+  dynamics: Any  # int32 [..., K * 8] the predicted dynamics tokens (tokenizer ids)
+
+
+def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: decoding.Generation) -> Plan:
+  """Format check + FAST decode of generated sequences (traceable, any leading dims)."""
+  lead = gen.tokens.shape[:-1]
+  parsed = vocab.parse(gen.tokens)
+  flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
+  traj, ok = fast_jax.decode(tables, flat(parsed["actions"]), flat(parsed["num_actions"]))
+  traj, ok = traj.reshape(lead + traj.shape[1:]), ok.reshape(lead)
+  valid = parsed["valid_format"] & ok
+  traj = jnp.where(valid[..., None, None], traj, 0.0)
+  return Plan(trajectory=traj, valid=valid, valid_format=parsed["valid_format"], tokens=gen.tokens,
+              logps=gen.logps, length=gen.length, dynamics=parsed["dynamics"])
+
+
+@dataclasses.dataclass
+class Planner:
+  """A trained policy as ``plan(observation) -> Plan`` (numpy in, numpy out)."""
+
+  config: policy_lib.PolicyConfig
+  params: Any
+  vocab: vocab_lib.Vocab
+  tables: fast_jax.FastDecodeTables
+  decode: decoding.DecodeConfig = decoding.DecodeConfig()
+
+  def check(self, obs: Observation) -> None:
+    c = self.config
+    h, w = c.image_size
+    imgs = np.asarray(obs.images)
+    if imgs.ndim != 5 or imgs.shape[1:] != (c.num_frames, h, w, 3) or imgs.dtype != np.uint8:
+      raise ValueError(f"observation.images: expected uint8 [B, {c.num_frames}, {h}, {w}, 3], got "
+                       f"{imgs.dtype} {list(imgs.shape)}")
+    b = imgs.shape[0]
+    ins = np.asarray(obs.instruction)
+    if ins.shape != (b, c.text_len - 1):
+      raise ValueError(f"observation.instruction: expected [{b}, {c.text_len - 1}], got {list(ins.shape)}")
+    if ins.size and (ins.min() < 0 or ins.max() >= self.vocab.num_words):
+      raise ValueError(f"observation.instruction: expected word ids in [0, {self.vocab.num_words}), got "
+                       f"[{ins.min()}, {ins.max()}]")
+    ego = np.asarray(obs.ego_state)
+    if ego.shape != (b, c.ego_state_dim):
+      raise ValueError(f"observation.ego_state: expected [{b}, {c.ego_state_dim}], got {list(ego.shape)}")
+
+  def plan(self, obs: Observation, key: jax.Array | None = None) -> Plan:
+    """Plans for a batch of observations (greedy unless ``decode.temperature`` > 0)."""
+    self.check(obs)
+    key = jax.random.key(0) if key is None else key
+    out = _plan_jit(self.config, self.vocab, self.decode, self.params, self.tables,
+                    jnp.asarray(obs.images), jnp.asarray(obs.instruction, jnp.int32),
+                    jnp.asarray(obs.ego_state, jnp.float32), key)
+    return jax.device_get(out)
+
+  def __call__(self, obs: Observation, key: jax.Array | None = None) -> np.ndarray:
+    return self.plan(obs, key).trajectory
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _plan_jit(config, vocab, decode, params, tables, images, instruction, ego_state, key):
+  model = policy_lib.Policy(config)
+  gen = decoding.generate(model, params, vocab, images, text_ids(vocab, instruction), ego_state, key, decode)
+  return decode_plan(vocab, tables, gen)

@@ -1,0 +1,575 @@
+"""Stage 2 of DynVLA: supervised fine-tuning on Dynamics CoT (paper Section 3.2, Appendix B).
+
+``main(config, workdir)`` builds the SFT data from the world, trains the prefix-LM policy on
+y = [BOD, D_t .. D_{t+K-1}, EOD, BOA, A_1 .. A_n, EOA] (``cot="dynamics"``) or y = [BOA, A.., EOA]
+(``cot="none"``, the "w/o CoT" row), then evaluates it closed-form on the test split with the PDM
+Score and writes ``WORKDIR/summary.json``. A rerun on the same workdir resumes.
+
+Data (``build_split``): for each sample the context (O_{t-1}, O_t, the instruction, the ego state),
+the FAST ids of the expert trajectory, and the dynamics tokens D_{t+k} = E_dyn(O_{t+k}, O_{t+k+1})
+for every k < the world's k_max, from the frozen stage-1 encoder. They are computed once per dataset
+and cached (``WORKDIR/data`` or ``data.cache_dir``), keyed by the world config, the tokenizer
+checkpoint and the FAST tokenizer, so SFT runs with other horizons reuse the same file. In the world's
+frame layout image frame 1 is O_t, so D_{t+k} encodes frames (1 + k, 2 + k).
+
+FAST is fitted on the train trajectories (``fast`` config) and saved in ``WORKDIR/fast``, or read
+from a finished FAST directory (``data.fast_dir``).
+
+Loss: L_SFT = L_dyn + lambda_act L_act, each the mean token NLL over its segment (BOD .. EOD and
+BOA .. EOA), with per-segment token accuracy logged beside them.
+
+Public API for later stages: ``load(workdir) -> (Planner, SFTConfig)`` restores a trained policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from tqdm import tqdm
+
+from dynvla_jax.actions import fast
+from dynvla_jax.actions import fast_jax
+from dynvla_jax.metrics import baselines
+from dynvla_jax.models import dynamics_tokenizer as dt
+from dynvla_jax.models import policy as policy_lib
+from dynvla_jax.policy import decoding
+from dynvla_jax.policy import planner as planner_lib
+from dynvla_jax.policy import vocab as vocab_lib
+from dynvla_jax.train import checkpoints
+from dynvla_jax.train import config as config_lib
+from dynvla_jax.train import loop
+from dynvla_jax.train import metrics as metrics_lib
+from dynvla_jax.world import config as wconfig
+from dynvla_jax.world import dataset
+from dynvla_jax.world import text
+
+COT_MODES: tuple[str, ...] = ("none", "dynamics")
+STAGE = "sft"
+
+
+# Configs --------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class SFTDataConfig:
+  """Where the SFT data comes from and where its token cache lives."""
+
+  world_preset: str = "small"  # dynvla_jax.world.config preset
+  num_train: int = 0  # train samples (0: the world's num_train)
+  num_test: int = 0  # test samples evaluated (0: the world's num_test)
+  tokenizer_dir: str = ""  # stage-1 workdir (required for cot="dynamics"; --tokenizer on the CLI)
+  fast_dir: str = ""  # a saved FAST tokenizer to use ("" = fit one on the train split into WORKDIR/fast)
+  cache_dir: str = ""  # the dynamics / FAST token cache ("" = WORKDIR/data)
+  world_cache_dir: str = ""  # read / fill the world's own shard cache here (shared with other stages)
+
+  def __post_init__(self):
+    if self.world_preset not in wconfig.PRESETS:
+      raise ValueError(f"SFTDataConfig.world_preset: expected one of {wconfig.PRESETS}, "
+                       f"got {self.world_preset!r}")
+    if self.num_train < 0 or self.num_test < 0:
+      raise ValueError(f"SFTDataConfig.num_train/num_test: expected ints >= 0, got "
+                       f"{(self.num_train, self.num_test)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SFTLossConfig:
+  act: float = 1.0  # lambda_act: weight of the action segment's NLL (paper: 1.0)
+
+  def __post_init__(self):
+    if self.act <= 0:
+      raise ValueError(f"SFTLossConfig.act: expected a weight > 0, got {self.act!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SFTEvalConfig:
+  """Evaluation on the test split."""
+
+  batch_size: int = 64  # contexts per decode call
+  temperature: float = 0.0  # decoding (0 = greedy, the paper's evaluation)
+  constrained: bool = False  # format-constrained decoding (off: validity measures what the model learnt)
+  latency_samples: int = 8  # batch-1 plans timed for the latency figure
+
+  def __post_init__(self):
+    if self.batch_size < 1 or self.latency_samples < 0:
+      raise ValueError(f"SFTEvalConfig: expected batch_size >= 1 and latency_samples >= 0, got "
+                       f"{(self.batch_size, self.latency_samples)}")
+
+  def decode_config(self) -> decoding.DecodeConfig:
+    return decoding.DecodeConfig(temperature=self.temperature, constrained=self.constrained)
+
+
+@dataclasses.dataclass(frozen=True)
+class SFTConfig:
+  """Everything stage 2 reads. ``model.vocab_size`` / ``max_len`` are set from the vocabulary."""
+
+  name: str = STAGE
+  cot: str = "dynamics"  # "dynamics" (Dynamics CoT) or "none" (actions only, K = 0)
+  horizon: int = 2  # K, dynamics steps in the CoT (paper default 2: 16 tokens); ignored for cot="none"
+  model: policy_lib.PolicyConfig = policy_lib.PolicyConfig()
+  fast: fast.FastConfig = fast.FastConfig()
+  data: SFTDataConfig = SFTDataConfig()
+  loss: SFTLossConfig = SFTLossConfig()
+  # The paper's SFT optimizer: AdamW (b2 0.95), cosine, 100 warm-up steps, peak 1e-4.
+  optim: config_lib.OptimConfig = config_lib.OptimConfig(peak_lr=1e-4, warmup_steps=100)
+  loop: config_lib.LoopConfig = config_lib.LoopConfig(steps=4000, batch_size=32)
+  eval: SFTEvalConfig = SFTEvalConfig()
+
+  def __post_init__(self):
+    if self.cot not in COT_MODES:
+      raise ValueError(f"SFTConfig.cot: expected one of {COT_MODES}, got {self.cot!r}")
+    w = self.world_config()
+    if not isinstance(self.horizon, int) or not 0 <= self.horizon <= w.k_max:
+      raise ValueError(f"SFTConfig.horizon: expected an int in [0, k_max={w.k_max}] of world preset "
+                       f"{self.data.world_preset!r}, got {self.horizon!r}")
+    if self.cot == "dynamics" and self.horizon == 0:
+      raise ValueError("SFTConfig.horizon: expected >= 1 for cot='dynamics' (use cot='none' for K = 0)")
+    if self.model.image_size != (w.image_height, w.image_width):
+      raise ValueError(f"SFTConfig.model.image_size: expected {(w.image_height, w.image_width)} of world "
+                       f"preset {self.data.world_preset!r}, got {self.model.image_size}")
+
+  @property
+  def k(self) -> int:
+    """The effective horizon K (0 without CoT)."""
+    return self.horizon if self.cot == "dynamics" else 0
+
+  def world_config(self) -> wconfig.WorldConfig:
+    return wconfig.get_world_config(self.data.world_preset)
+
+
+def _model(world_preset: str, variant: str, **kw: Any) -> policy_lib.PolicyConfig:
+  w = wconfig.get_world_config(world_preset)
+  return policy_lib.PolicyConfig(image_size=(w.image_height, w.image_width), text_len=text.MAX_WORDS + 1,
+                                 **policy_lib.VARIANTS[variant], **kw)
+
+
+def _tiny() -> SFTConfig:
+  """Tests and smoke runs: seconds on CPU."""
+  return SFTConfig(model=_model("tiny", "mu", patch_size=8), fast=fast.get_config("tiny"),
+                   data=SFTDataConfig(world_preset="tiny", num_train=64, num_test=16),
+                   optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=5),
+                   loop=config_lib.LoopConfig(steps=20, batch_size=8, log_every=5, ckpt_every=10),
+                   eval=SFTEvalConfig(batch_size=16, latency_samples=2))
+
+
+def _small() -> SFTConfig:
+  """The CPU demo (<= 8 minutes per run on 2 cores, world generation included)."""
+  # Trained from scratch, a small model needs a larger step than the paper's 1e-4 (which fine-tunes a
+  # pretrained 8B model): 1e-3 with the paper's schedule shape.
+  return SFTConfig(model=_model("small", "S"), fast=fast.get_config("small"),
+                   data=SFTDataConfig(world_preset="small"),
+                   optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
+                   loop=config_lib.LoopConfig(steps=1500, batch_size=32, log_every=50, ckpt_every=500))
+
+
+def _base() -> SFTConfig:
+  """One GPU."""
+  return SFTConfig(model=_model("base", "B", dtype="bfloat16"), fast=fast.get_config("base"),
+                   data=SFTDataConfig(world_preset="base"),
+                   optim=config_lib.OptimConfig(peak_lr=3e-4, warmup_steps=500),
+                   loop=config_lib.LoopConfig(steps=40_000, batch_size=64, log_every=100, ckpt_every=5000))
+
+
+def _paper() -> SFTConfig:
+  """Appendix B: an 8B-sized decoder, AdamW b2 0.95, cosine, 100 warm-up steps, peak lr 1e-4."""
+  return SFTConfig(model=_model("paper", "paper", dtype="bfloat16", remat=True), fast=fast.get_config("paper"),
+                   data=SFTDataConfig(world_preset="paper"),
+                   optim=config_lib.OptimConfig(peak_lr=1e-4, warmup_steps=100),
+                   loop=config_lib.LoopConfig(steps=20_000, batch_size=32, log_every=100, ckpt_every=2000))
+
+
+PRESETS = config_lib.Presets(STAGE)
+PRESETS.register("tiny", _tiny)
+PRESETS.register("small", _small)
+PRESETS.register("base", _base)
+PRESETS.register("paper", _paper)
+PRESETS.register("debug", _tiny)
+
+
+def get_config(preset: str, **overrides: Any) -> SFTConfig:
+  return PRESETS.get(preset, **overrides)
+
+
+# Tokenizer hand-off ---------------------------------------------------------------------------------
+def load_tokenizer(cfg: SFTConfig) -> tuple[dt.Tokenizer | None, Any, dict[str, Any]]:
+  """The frozen stage-1 tokenizer (None for cot="none" without one) and its identity.
+
+  Raises ValueError naming the problem when the directory is missing, is not a tokenizer run, or does
+  not fit the world (image size).
+  """
+  from dynvla_jax.stages import tokenizer as tok_stage
+
+  path = cfg.data.tokenizer_dir
+  if not path:
+    if cfg.cot == "dynamics":
+      raise ValueError("SFT with cot='dynamics' needs a trained tokenizer: pass --tokenizer TOKDIR "
+                       "(a python -m experiments.tokenizer workdir)")
+    return None, None, {"tokenizer": None, "tokenizer_config": config_lib.to_dict(dt.TokenizerConfig())}
+  try:
+    assets, step = checkpoints.load_assets(path)
+  except FileNotFoundError as e:
+    raise ValueError(f"tokenizer workdir {path!r}: no finished tokenizer checkpoint ({e})") from e
+  if assets.get("stage") != "tokenizer" or "tokenizer_config" not in assets:
+    raise ValueError(f"tokenizer workdir {path!r}: expected a stage 'tokenizer' checkpoint, got stage "
+                     f"{assets.get('stage')!r}")
+  tok, params = tok_stage.load(path)
+  w = cfg.world_config()
+  if tok.config.image_size != (w.image_height, w.image_width):
+    raise ValueError(f"tokenizer workdir {path!r}: its image size {tok.config.image_size} differs from the "
+                     f"world preset {cfg.data.world_preset!r} ({w.image_height}, {w.image_width})")
+  ident = {"tokenizer": os.path.abspath(path), "step": step,
+           "tokenizer_config": config_lib.to_dict(tok.config)}
+  return tok, params, ident
+
+
+def check_tokenizer_compatible(recorded: dict[str, Any], got: dict[str, Any]) -> None:
+  """A resumed / loaded SFT run must see the token layout it was trained with."""
+  keys = ("n_ego", "n_env", "m_ego", "m_env", "decouple", "image_size")
+  a, b = recorded.get("tokenizer_config", {}), got.get("tokenizer_config", {})
+  diff = {k: (a.get(k), b.get(k)) for k in keys if _norm(a.get(k)) != _norm(b.get(k))}
+  if diff:
+    raise ValueError(f"tokenizer differs from the one this SFT run was trained with: {diff} (recorded, given)")
+
+
+def _norm(v):
+  return tuple(v) if isinstance(v, (list, tuple)) else v
+
+
+def _tokenizer_layout(ident: dict[str, Any]) -> dt.TokenizerConfig:
+  d = dict(ident["tokenizer_config"])
+  for k in ("image_size", "bev_size", "action_mean", "action_scale"):
+    if k in d:
+      d[k] = tuple(d[k])
+  return dt.TokenizerConfig(**d)
+
+
+# Data -----------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class SFTData:
+  """One split's SFT arrays on the host."""
+
+  images: np.ndarray  # uint8 [N, 2, H, W, 3] O_{t-1}, O_t
+  instruction: np.ndarray  # int32 [N, W] world word ids
+  ego_state: np.ndarray  # float32 [N, 5]
+  trajectory: np.ndarray  # float32 [N, 8, 3] expert plan
+  family: np.ndarray  # int32 [N]
+  dynamics: np.ndarray  # int32 [N, k_max * 8] D_t .. D_{t+k_max-1} (zeros without a tokenizer)
+  actions: np.ndarray  # int32 [N, 8 * D] FAST ids, -1 padded
+  num_actions: np.ndarray  # int32 [N]
+
+  def __len__(self) -> int:
+    return self.images.shape[0]
+
+  FIELDS = ("images", "instruction", "ego_state", "trajectory", "family", "dynamics", "actions", "num_actions")
+
+
+def _encode_dynamics(tok: dt.Tokenizer | None, params: Any, images: np.ndarray, k_max: int,
+                     chunk: int = 128) -> np.ndarray:
+  n = images.shape[0]
+  if tok is None:
+    return np.zeros((n, k_max * 8), np.int32)
+  out = []
+  for s in range(0, n, chunk):
+    imgs = images[s:s + chunk]
+    b = imgs.shape[0]
+    if b < chunk:  # pad so that one compiled shape serves every chunk
+      imgs = np.concatenate([imgs, np.repeat(imgs[-1:], chunk - b, axis=0)])
+    steps = [np.asarray(tok.encode(params, imgs[:, 1 + k], imgs[:, 2 + k])) for k in range(k_max)]
+    out.append(np.concatenate(steps, axis=1)[:b])
+  return np.concatenate(out).astype(np.int32)
+
+
+def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None, tok_params: Any,
+                tok_ident: dict[str, Any], fast_tok: fast.FastTokenizer, cache_dir: str,
+                samples: Any = None, ds: dataset.DrivingDataset | None = None) -> SFTData:
+  """The SFT arrays of the first ``size`` samples of ``split`` (from the cache when it holds them)."""
+  ds = ds or world_dataset(cfg)
+  source = ds.cfg.to_dict() if hasattr(ds, "cfg") else {"dataset": type(ds).__name__,
+                                                           "root": getattr(ds, "root", None)}
+  key = json.dumps({"world": source, "split": split, "size": size, "tokenizer": tok_ident.get("tokenizer"),
+                    "tokenizer_step": tok_ident.get("step"), "fast": fast_tok.fingerprint},
+                   sort_keys=True, default=str)
+  path = os.path.join(cache_dir, f"sft_{split}_{size}_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
+  if os.path.exists(path):
+    try:
+      with np.load(path) as z:
+        return SFTData(**{f: z[f] for f in SFTData.FIELDS})
+    except Exception as e:  # a truncated / corrupt cache file: say which, never train on it
+      raise ValueError(f"SFT data cache {path} is unreadable ({e}); delete it to rebuild") from e
+  if samples is None:
+    samples = load_samples(ds, split, size)
+  images = np.asarray(samples.images)
+  ids, lengths = fast_tok.encode_batch(np.asarray(samples.trajectory, np.float64))
+  data = SFTData(images=images[:, :2].copy(), instruction=np.asarray(samples.instruction, np.int32),
+                 ego_state=np.asarray(samples.ego_state, np.float32),
+                 trajectory=np.asarray(samples.trajectory, np.float32),
+                 family=np.asarray(samples.family, np.int32),
+                 dynamics=_encode_dynamics(tok, tok_params, images, images.shape[1] - 2), actions=ids, num_actions=lengths)
+  os.makedirs(cache_dir, exist_ok=True)
+  tmp = path + ".tmp.npz"
+  np.savez(tmp, **{f: getattr(data, f) for f in SFTData.FIELDS})
+  os.replace(tmp, path)  # atomic: an interrupted build leaves no half file under the final name
+  return data
+
+
+def world_dataset(cfg: SFTConfig) -> dataset.WorldDataset:
+  """The built-in world of ``cfg`` (through its shard cache when ``data.world_cache_dir`` is set)."""
+  return dataset.WorldDataset(cfg.world_config(), cfg.data.world_cache_dir or None)
+
+
+def load_samples(ds: dataset.DrivingDataset, split: str, size: int, chunk: int = 128) -> Any:
+  """The first ``size`` samples of ``split`` from any ``DrivingDataset`` (the world or real data)."""
+  if split != "train" and size > ds.size(split):
+    raise ValueError(f"data: expected at most {ds.size(split)} {split} samples, got {size}")
+  parts = [ds.batch(split, s, min(chunk, size - s))
+           for s in tqdm(range(0, size, chunk), desc=f"data {split}", leave=False)]
+  return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
+
+
+def fit_or_load_fast(cfg: SFTConfig, workdir: str, train_traj: np.ndarray | None) -> fast.FastTokenizer:
+  """FAST from ``data.fast_dir``, else from WORKDIR/fast, else fitted on the train trajectories."""
+  if cfg.data.fast_dir:
+    return fast.load(cfg.data.fast_dir)
+  own = os.path.join(workdir, "fast")
+  if os.path.exists(os.path.join(own, fast.META_FILE)):
+    return fast.load(own)
+  if train_traj is None:
+    raise ValueError(f"{workdir}: no FAST tokenizer in {own} and no train trajectories to fit one")
+  tok = fast.fit(train_traj, cfg.fast)
+  tok.save(own)
+  return tok
+
+
+# Loss and task --------------------------------------------------------------------------------------
+@struct.dataclass
+class SFTBatch:
+  images: Any  # uint8 [B, 2, H, W, 3]
+  text: Any  # int32 [B, text_len] policy ids (words + BOS)
+  ego_state: Any  # float32 [B, 5]
+  targets: Any  # int32 [B, L]
+  segments: Any  # int8 [B, L] 0 pad, 1 dynamics, 2 actions
+
+
+def make_batch(data: SFTData, idx: np.ndarray, vocab: vocab_lib.Vocab) -> SFTBatch:
+  y, seg = vocab.targets(data.dynamics[idx], data.actions[idx], data.num_actions[idx])
+  words = data.instruction[idx] + vocab.word_offset
+  txt = np.concatenate([words, np.full((len(idx), 1), vocab_lib.BOS, np.int32)], axis=1).astype(np.int32)
+  return SFTBatch(images=data.images[idx], text=txt, ego_state=data.ego_state[idx], targets=y, segments=seg)
+
+
+def train_indices(n: int, step: int, batch_size: int, seed: int) -> np.ndarray:
+  """Sample indices of train step ``step``: epoch-wise permutations, a pure function of (seed, step)."""
+  pos = step * batch_size + np.arange(batch_size)
+  epochs = pos // n
+  out = np.empty(batch_size, np.int64)
+  for e in np.unique(epochs):
+    perm = np.random.default_rng((seed, 11, int(e))).permutation(n)
+    out[epochs == e] = perm[pos[epochs == e] % n]
+  return out
+
+
+def segment_losses(logits: jax.Array, targets: jax.Array, segments: jax.Array) -> dict[str, jax.Array]:
+  """Mean NLL and token accuracy of each segment (dynamics 1, actions 2) from logits [B, L, V]."""
+  logp = jax.nn.log_softmax(logits, axis=-1)
+  # One-hot rather than an integer gather: XLA's CPU backend constant-folds the gather's index
+  # arithmetic slowly for large vocabularies (seen in stage 1).
+  nll = -jnp.sum(jax.nn.one_hot(targets, logits.shape[-1], dtype=logp.dtype) * logp, axis=-1)
+  correct = (jnp.argmax(logits, axis=-1) == targets).astype(jnp.float32)
+  out = {}
+  for name, s in (("dyn", 1), ("act", 2)):
+    m = (segments == s).astype(jnp.float32)
+    count = jnp.maximum(jnp.sum(m), 1.0)
+    out[f"loss/{name}"] = jnp.sum(nll * m) / count
+    out[f"acc/{name}"] = jnp.sum(correct * m) / count
+  return out
+
+
+def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: policy_lib.PolicyConfig,
+              assets: dict[str, Any]) -> loop.Task:
+  model = policy_lib.Policy(model_cfg)
+
+  def init(rng):
+    return policy_lib.init(model_cfg, rng), {}
+
+  def loss_fn(params, extra, batch: SFTBatch, rng):
+    del extra, rng
+    logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, batch.targets)
+    m = segment_losses(logits, batch.targets, batch.segments)
+    loss = m["loss/dyn"] + cfg.loss.act * m["loss/act"] if cfg.k else cfg.loss.act * m["loss/act"]
+    return loss, {"metrics": m}
+
+  terms = ("loss/dyn", "loss/act") if cfg.k else ("loss/act",)
+  n = len(data)
+  return loop.Task(init=init, loss=loss_fn,
+                   batch=lambda s: make_batch(data, train_indices(n, s, cfg.loop.batch_size, cfg.loop.seed),
+                                              vocab),
+                   loss_terms=terms, progress_keys=("loss",) + terms + tuple(
+                       f"acc/{t.split('/')[1]}" for t in terms), assets=assets)
+
+
+# Loading a trained policy ---------------------------------------------------------------------------
+def load(workdir: str, step: int | None = None, decode: decoding.DecodeConfig | None = None
+         ) -> tuple[planner_lib.Planner, dict[str, Any]]:
+  """A trained SFT policy as a ``Planner`` and its checkpoint assets (latest checkpoint by default).
+
+  Raises ValueError when ``workdir`` holds no SFT checkpoint (e.g. a tokenizer run).
+  """
+  try:
+    assets, step = checkpoints.load_assets(workdir, step)
+  except FileNotFoundError as e:
+    raise ValueError(f"{workdir!r}: expected a finished SFT workdir, found no checkpoint ({e})") from e
+  if assets.get("stage") not in (STAGE, "rft"):
+    raise ValueError(f"{workdir!r}: expected an SFT (or RFT) checkpoint, got stage {assets.get('stage')!r}")
+  model_cfg = config_lib.from_dict(policy_lib.PolicyConfig, assets["policy_config"])
+  vocab = vocab_lib.Vocab.from_dict(assets["vocab"])
+  fast_tok = fast.load(assets["fast_dir"] if os.path.isabs(assets["fast_dir"])
+                       else os.path.join(workdir, assets["fast_dir"]))
+  if fast_tok.fingerprint != assets["fast_fingerprint"]:
+    raise ValueError(f"{workdir!r}: the FAST tokenizer at {assets['fast_dir']} is not the one this policy "
+                     f"was trained with (fingerprint {fast_tok.fingerprint[:12]} vs "
+                     f"{assets['fast_fingerprint'][:12]})")
+  params, _, _ = checkpoints.load_params(workdir, expected=policy_lib.abstract_params(model_cfg), step=step)
+  dec = decode or decoding.DecodeConfig()
+  return planner_lib.Planner(model_cfg, params, vocab, fast_jax.tables(fast_tok), dec), assets
+
+
+# Evaluation -----------------------------------------------------------------------------------------
+def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg: SFTEvalConfig
+             ) -> dict[str, Any]:
+  """PDMS + sub-scores (overall, per family), ADE, validity, dynamics-token accuracy, batch-1 latency."""
+  n = len(data)
+  bs = eval_cfg.batch_size
+  trajs, valid, vformat, dyn = [], [], [], []
+  for s in tqdm(range(0, n, bs), desc="evaluate", leave=False):
+    idx = np.minimum(np.arange(s, s + bs), n - 1)  # pad the last batch: one compiled shape
+    real = np.arange(s, s + bs) < n
+    obs = planner_lib.Observation(images=data.images[idx], instruction=data.instruction[idx],
+                                  ego_state=data.ego_state[idx])
+    p = planner.plan(obs)
+    trajs.append(p.trajectory[real])
+    valid.append(p.valid[real])
+    vformat.append(p.valid_format[real])
+    dyn.append(p.dynamics[real])
+  traj = np.concatenate(trajs)
+  valid, vformat, dyn = np.concatenate(valid), np.concatenate(vformat), np.concatenate(dyn)
+  result = baselines.evaluate(traj, samples)
+  cv = baselines.evaluate(np.asarray(baselines.constant_velocity(jnp.asarray(data.ego_state))), samples)
+  out = {"overall": result["overall"], "per_family": result["per_family"], "count": result["count"],
+         "validity": float(valid.mean()), "format_validity": float(vformat.mean()),
+         "constant_velocity": cv["overall"]}
+  k = planner.vocab.num_dyn_tokens
+  if k:
+    truth = data.dynamics[:, :k]
+    ok = vformat[:, None]
+    eq = (dyn == truth) & ok
+    v = planner.vocab
+    slot = np.arange(k) % v.tokens_per_step
+    denom = max(int(ok.sum()), 1)
+    acc = {"all": float(eq.sum() / (denom * k)),
+           "first_step": float(eq[:, :v.tokens_per_step].sum() / (denom * v.tokens_per_step))}
+    ego = (np.asarray(v.dyn_high) < v.num_dynamics)[slot]  # slots of the ego codebook (decoupled)
+    env = (np.asarray(v.dyn_low) > 0)[slot]
+    for name, m in (("ego_slots", ego), ("env_slots", env)):
+      if m.any():
+        acc[name] = float(eq[:, m].sum() / (denom * m.sum()))
+    out["dynamics_accuracy"] = acc
+  out["latency_ms_batch1"] = measure_latency(planner, data, eval_cfg.latency_samples)
+  return out
+
+
+def measure_latency(planner: planner_lib.Planner, data: SFTData, samples: int) -> float | None:
+  """Median wall time of one batch-1 plan (after compilation), in ms."""
+  if samples < 1:
+    return None
+  times = []
+  for i in range(samples + 1):
+    obs = planner_lib.Observation(images=data.images[i % len(data)][None],
+                                  instruction=data.instruction[i % len(data)][None],
+                                  ego_state=data.ego_state[i % len(data)][None])
+    t0 = time.perf_counter()
+    jax.block_until_ready(planner.plan(obs).trajectory)
+    if i:  # the first call compiles
+      times.append(time.perf_counter() - t0)
+  return float(np.median(times) * 1e3)
+
+
+# Stage entry point ----------------------------------------------------------------------------------
+OUTPUTS = ("summary.json", "fast")
+
+
+def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
+            ds: dataset.DrivingDataset | None = None) -> dict[str, Any]:
+  """Tokenizer, FAST, vocabulary, model config and the SFT data of ``config`` (what train and eval need).
+
+  ``ds`` is the data source (default: the built-in world of ``config``); real data plugs in here as a
+  ``world.dataset.DrivingDataset``.
+  """
+  w = config.world_config()
+  ds = ds or world_dataset(config)
+  tok, tok_params, tok_ident = load_tokenizer(config)
+  cache = config.data.cache_dir or os.path.join(workdir, "data")
+  n_train = config.data.num_train or w.num_train
+  n_test = config.data.num_test or w.num_test
+  own_fast = not config.data.fast_dir and not os.path.exists(os.path.join(workdir, "fast", fast.META_FILE))
+  train_samples = load_samples(ds, "train", n_train) if own_fast else None
+  fast_tok = fit_or_load_fast(config, workdir, None if train_samples is None
+                              else np.asarray(train_samples.trajectory, np.float64))
+  train = build_split(config, "train", n_train, tok, tok_params, tok_ident, fast_tok, cache, train_samples, ds)
+  test_samples = load_samples(ds, "test", n_test) if with_test else None
+  test = build_split(config, "test", n_test, tok, tok_params, tok_ident, fast_tok, cache,
+                     test_samples, ds) if with_test else None
+  vocab = vocab_lib.Vocab.create(_tokenizer_layout(tok_ident), fast_tok, len(text.WORDS), config.k)
+  model_cfg = dataclasses.replace(config.model, vocab_size=vocab.size, max_len=vocab.max_len)
+  fast_dir = config.data.fast_dir and os.path.abspath(config.data.fast_dir) or "fast"
+  assets = {"stage": config.name, "policy_config": config_lib.to_dict(model_cfg), "vocab": vocab.to_dict(),
+            "fast_dir": fast_dir, "fast_fingerprint": fast_tok.fingerprint, "tokenizer": tok_ident,
+            "cot": config.cot, "horizon": config.k, "stage_config": config_lib.to_dict(config)}
+  return {"train": train, "test": test, "test_samples": test_samples, "vocab": vocab, "model": model_cfg,
+          "assets": assets, "fast": fast_tok, "tokenizer": tok_ident}
+
+
+def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
+         ds: dataset.DrivingDataset | None = None) -> dict[str, Any]:
+  """Train (or resume) in ``workdir``, evaluate on the test split, write summary.json; return it.
+
+  ``ds``: the data source (default the built-in world of ``config.data.world_preset``).
+  """
+  t_start = time.perf_counter()
+  resumed = loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS)
+  if resumed:  # the run must continue with the token layout it started with
+    old_assets, _ = checkpoints.load_assets(workdir)
+    _, _, ident = load_tokenizer(config)
+    check_tokenizer_compatible(old_assets.get("tokenizer", {}), ident)
+  ctx = prepare(config, workdir, ds=ds)
+  t_data = time.perf_counter() - t_start
+  result = loop.train(make_task(config, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"]),
+                      config.optim, config.loop, workdir)
+  t_train = time.perf_counter() - t_start - t_data
+  planner, _ = load(workdir, decode=config.eval.decode_config())
+  summary = {"method": f"sft_{config.cot}", "cot": config.cot, "horizon": config.k,
+             **evaluate(planner, ctx["test_samples"], ctx["test"], config.eval)}
+  rows = metrics_lib.read(os.path.join(workdir, metrics_lib.METRICS_FILE))
+  rates = [r["steps_per_sec"] for r in rows if isinstance(r.get("steps_per_sec"), (int, float))
+           and np.isfinite(r["steps_per_sec"])]
+  last = rows[-1] if rows else {}
+  summary["training"] = {
+      "steps": config.loop.steps, "resumed_from": result.start_step, "num_traces": result.num_traces,
+      "first_step_seconds": result.first_step_seconds,
+      "steps_per_sec": float(np.median(rates)) if rates else None,
+      "final": {k: v for k, v in last.items() if k.startswith(("loss", "acc"))},
+      "data_seconds": t_data, "train_seconds": t_train, "train_samples": len(ctx["train"]),
+      "vocab_size": ctx["vocab"].size, "max_len": ctx["vocab"].max_len,
+      "mean_action_tokens": float(np.mean(ctx["train"].num_actions)),
+  }
+  summary["training"]["total_seconds"] = time.perf_counter() - t_start
+  tmp = os.path.join(workdir, "summary.json.tmp")
+  with open(tmp, "w") as f:
+    json.dump(summary, f, indent=2)
+  os.replace(tmp, os.path.join(workdir, "summary.json"))
+  return summary

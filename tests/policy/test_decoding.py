@@ -1,0 +1,116 @@
+"""KV-cache decoding: equal to full recomputation, constrained sequences always decode, groups vmap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dynvla_jax.actions import fast, fast_jax, synthetic
+from dynvla_jax.models import dynamics_tokenizer as dt
+from dynvla_jax.models import policy as policy_lib
+from dynvla_jax.policy import decoding, planner as planner_lib, vocab as vocab_lib
+from dynvla_jax.world import text
+
+B = 4
+
+
+@pytest.fixture(scope="module")
+def fast_tok():
+  return fast.fit(synthetic.trajectories(512, seed=0), fast.get_config("tiny"))
+
+
+@pytest.fixture(scope="module")
+def setup(fast_tok):
+  vocab = vocab_lib.Vocab.create(dt.TokenizerConfig(), fast_tok, len(text.WORDS), horizon=1)
+  cfg = policy_lib.PolicyConfig(image_size=(32, 64), patch_size=16, text_len=text.MAX_WORDS + 1,
+                                vocab_size=vocab.size, max_len=vocab.max_len, **policy_lib.VARIANTS["mu"])
+  params = policy_lib.init(cfg, jax.random.key(0))
+  rng = np.random.default_rng(0)
+  obs = planner_lib.Observation(images=rng.integers(0, 256, (B, 2, 32, 64, 3), dtype=np.uint8),
+                                instruction=rng.integers(1, len(text.WORDS), (B, text.MAX_WORDS)).astype(np.int32),
+                                ego_state=rng.normal(size=(B, 5)).astype(np.float32))
+  txt = planner_lib.text_ids(vocab, jnp.asarray(obs.instruction))
+  return vocab, cfg, params, obs, txt
+
+
+def _run(fn, setup, config, key=0):
+  vocab, cfg, params, obs, txt = setup
+  model = policy_lib.Policy(cfg)
+  f = jax.jit(lambda p, i, t, e, k: fn(model, p, vocab, i, t, e, k, config))
+  return f(params, jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state), jax.random.key(key))
+
+
+def test_prefix_lm_mask():
+  m = np.asarray(policy_lib.prefix_lm_mask(3, 6))
+  assert m[:3, :3].all() and not m[:3, 3:].any()  # the prefix never sees targets
+  assert m[4].tolist() == [True] * 5 + [False]  # a target sees the prefix and itself, not later ones
+
+
+@pytest.mark.parametrize("constrained", [False, True])
+def test_kv_cache_equals_full_recomputation_token_for_token(setup, constrained):
+  cfg = decoding.DecodeConfig(constrained=constrained)
+  a = _run(decoding.generate, setup, cfg)
+  b = _run(decoding.generate_recompute, setup, cfg)
+  np.testing.assert_array_equal(np.asarray(a.tokens), np.asarray(b.tokens))
+  np.testing.assert_allclose(np.asarray(a.logps), np.asarray(b.logps), atol=1e-4)
+  np.testing.assert_array_equal(np.asarray(a.length), np.asarray(b.length))
+
+
+def test_logps_are_the_teacher_forced_log_probs(setup):
+  vocab, cfg, params, obs, txt = setup
+  gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, constrained=True), key=3)
+  tf = decoding.sequence_logps(policy_lib.Policy(cfg), params, jnp.asarray(obs.images), txt,
+                               jnp.asarray(obs.ego_state), gen.tokens)
+  live = np.arange(vocab.max_len)[None] < np.asarray(gen.length)[:, None]
+  np.testing.assert_allclose(np.asarray(tf)[live], np.asarray(gen.logps)[live], atol=1e-4)
+  assert np.all(np.asarray(gen.logps)[~live] == 0.0)
+  assert np.all(np.asarray(gen.tokens)[~live] == vocab_lib.PAD)
+
+
+def test_constrained_sampling_always_decodes(setup, fast_tok):
+  vocab = setup[0]
+  gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5, constrained=True), key=7)
+  plan = planner_lib.decode_plan(vocab, fast_jax.tables(fast_tok), gen)
+  assert bool(jnp.all(plan.valid)), "a constrained sequence must parse and decode"
+  free = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5), key=7)
+  assert not bool(jnp.all(planner_lib.decode_plan(vocab, fast_jax.tables(fast_tok), free).valid_format))
+
+
+def test_top_k_one_is_greedy_and_keys_matter(setup):
+  greedy = _run(decoding.generate, setup, decoding.DecodeConfig(constrained=True))
+  top1 = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_k=1, constrained=True))
+  np.testing.assert_array_equal(np.asarray(greedy.tokens), np.asarray(top1.tokens))
+  s1 = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_p=0.9, constrained=True), 1)
+  s2 = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_p=0.9, constrained=True), 2)
+  assert not np.array_equal(np.asarray(s1.tokens), np.asarray(s2.tokens))
+
+
+def test_group_generation_equals_a_loop_over_keys(setup):
+  vocab, cfg, params, obs, txt = setup
+  model = policy_lib.Policy(cfg)
+  conf = decoding.DecodeConfig(temperature=1.0, constrained=True)
+  keys = jax.random.split(jax.random.key(5), 3)
+  group = jax.jit(lambda k: decoding.generate_group(model, params, vocab, jnp.asarray(obs.images), txt,
+                                                    jnp.asarray(obs.ego_state), k, conf))(keys)
+  assert group.tokens.shape == (B, 3, vocab.max_len)
+  for g in range(3):
+    one = jax.jit(lambda k: decoding.generate(model, params, vocab, jnp.asarray(obs.images), txt,
+                                              jnp.asarray(obs.ego_state), k, conf))(keys[g])
+    np.testing.assert_array_equal(np.asarray(group.tokens[:, g]), np.asarray(one.tokens))
+
+
+def test_planner_checks_inputs_and_compiles_once(setup, fast_tok):
+  vocab, cfg, params, obs, _ = setup
+  p = planner_lib.Planner(cfg, params, vocab, fast_jax.tables(fast_tok), decoding.DecodeConfig(constrained=True))
+  before = planner_lib._plan_jit._cache_size()
+  out = p.plan(obs)
+  assert out.trajectory.shape == (B, 8, 3) and out.valid.all()
+  p.plan(planner_lib.Observation(images=obs.images[::-1].copy(), instruction=obs.instruction,
+                                 ego_state=obs.ego_state))
+  assert planner_lib._plan_jit._cache_size() == before + 1
+  with pytest.raises(ValueError, match="images: expected uint8"):
+    p.plan(planner_lib.Observation(images=obs.images[:, :1], instruction=obs.instruction,
+                                   ego_state=obs.ego_state))
+  with pytest.raises(ValueError, match="instruction: expected word ids"):
+    p.plan(planner_lib.Observation(images=obs.images, instruction=obs.instruction + 100,
+                                   ego_state=obs.ego_state))

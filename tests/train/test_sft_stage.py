@@ -1,0 +1,100 @@
+"""Stage 2 end to end on the tiny world: data, SFT for both CoT modes, resume, evaluation, hand-off errors."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from dynvla_jax.stages import sft
+from dynvla_jax.stages import tokenizer as tok_stage
+from dynvla_jax.train import loop
+from dynvla_jax.train import metrics
+from dynvla_jax.world import dataset
+
+TOK = {"hidden": "32", "mlp_dim": "64", "action_hidden": "16", "data.source": "synthetic", "train_pool": "8",
+       "val_size": "2", "eval.batch_size": "8", "figure_examples": "2", "log_every": "1", "ckpt_every": "2",
+       "progress": "false", "loop.steps": "2"}
+SFT = {"num_train": "32", "num_test": "8", "log_every": "2", "ckpt_every": "2", "progress": "false",
+       "eval.batch_size": "8", "latency_samples": "0", "decay_steps": "8"}
+
+
+@pytest.fixture(scope="module")
+def tok_dir(tmp_path_factory):
+  wd = str(tmp_path_factory.mktemp("tok"))
+  cfg = tok_stage.get_config("tiny", **TOK)
+  loop.prepare_workdir(wd, cfg)
+  loop.train(tok_stage.make_task(cfg, tok_stage.synthetic_clips(cfg.world_config(), 8, 0)), cfg.optim,
+             cfg.loop, wd)
+  return wd
+
+
+@pytest.fixture(scope="module")
+def ds(tiny_world_cfg):
+  return dataset.WorldDataset(tiny_world_cfg)
+
+
+def _cfg(steps, **kw):
+  return sft.get_config("tiny", **{**SFT, "loop.steps": str(steps), **kw})
+
+
+def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
+  wd = str(tmp_path / "sft")
+  s1 = sft.main(_cfg(2, tokenizer_dir=tok_dir, horizon="1"), wd, ds=ds)
+  assert s1["training"]["resumed_from"] == 0 and s1["training"]["num_traces"] == 1
+  summary = json.load(open(os.path.join(wd, "summary.json")))
+  assert summary["cot"] == "dynamics" and summary["horizon"] == 1 and summary["count"] == 8
+  for k in ("nc", "dac", "ttc", "comfort", "ep", "pdms", "ade"):
+    assert np.isfinite(summary["overall"][k]), k
+  assert 0.0 <= summary["validity"] <= summary["format_validity"] <= 1.0
+  assert set(summary["dynamics_accuracy"]) >= {"all", "ego_slots", "env_slots"}
+  assert 0.0 < summary["constant_velocity"]["pdms"] <= 1.0
+  assert os.path.exists(os.path.join(wd, "fast", "fast_tokenizer.json"))
+  assert any(f.startswith("sft_train_32_") for f in os.listdir(os.path.join(wd, "data")))
+  s2 = sft.main(_cfg(4, tokenizer_dir=tok_dir, horizon="1"), wd, ds=ds)  # more steps: resume
+  assert s2["training"]["resumed_from"] == 2
+  rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
+  assert [r["step"] for r in rows] == [2, 4] and all(np.isfinite(r["loss/dyn"]) for r in rows)
+  planner, assets = sft.load(wd)
+  assert assets["stage"] == "sft" and planner.vocab.horizon == 1 and planner.vocab.max_len == 1 + 8 + 2 + 25
+  with pytest.raises(ValueError, match="different config"):  # a changed horizon is not a resume
+    sft.main(_cfg(6, tokenizer_dir=tok_dir, horizon="2"), wd, ds=ds)
+
+
+def test_without_cot_needs_no_tokenizer(tmp_path, ds):
+  wd = str(tmp_path / "none")
+  s = sft.main(_cfg(2, cot="none"), wd, ds=ds)
+  assert s["cot"] == "none" and s["horizon"] == 0 and "dynamics_accuracy" not in s
+  planner, _ = sft.load(wd)
+  assert planner.vocab.action_start == 1 and planner.vocab.num_dyn_tokens == 0
+  rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
+  assert "loss/dyn" in rows[0] and rows[0]["loss/dyn"] == 0.0  # no dynamics segment to learn
+
+
+def test_sft_loss_falls_on_a_fixed_dataset(tmp_path, ds):
+  wd = str(tmp_path / "fit")
+  cfg = _cfg(40, cot="none", num_train="16", log_every="10", ckpt_every="40", peak_lr="3e-3", decay_steps="0")
+  loop.prepare_workdir(wd, cfg)
+  ctx = sft.prepare(cfg, wd, with_test=False, ds=ds)
+  res = loop.train(sft.make_task(cfg, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"]), cfg.optim,
+                   cfg.loop, wd)
+  first, last = res.rows[0]["loss"], res.rows[-1]["loss"]
+  assert last < 0.5 * first, (first, last)
+  assert res.rows[-1]["acc/act"] > res.rows[0]["acc/act"]
+
+
+def test_tokenizer_hand_off_errors(tmp_path, tok_dir):
+  with pytest.raises(ValueError, match="needs a trained tokenizer"):
+    sft.load_tokenizer(_cfg(2))
+  with pytest.raises(ValueError, match="no finished tokenizer checkpoint"):
+    sft.load_tokenizer(_cfg(2, tokenizer_dir=str(tmp_path / "missing")))
+  with pytest.raises(ValueError, match="expected an SFT"):
+    sft.load(tok_dir)
+  _, _, ident = sft.load_tokenizer(_cfg(2, tokenizer_dir=tok_dir))
+  other = {"tokenizer_config": {**ident["tokenizer_config"], "m_ego": 32}}
+  with pytest.raises(ValueError, match="m_ego"):
+    sft.check_tokenizer_compatible(ident, other)
+  with pytest.raises(ValueError, match="horizon"):
+    _cfg(2, horizon="9")
+  with pytest.raises(ValueError, match="cot"):
+    _cfg(2, cot="text")
