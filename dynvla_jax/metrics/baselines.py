@@ -2,8 +2,8 @@
 still, noisy expert) and ``evaluate``, which scores a set of plans and averages every metric overall and
 per scenario family.
 
-DynVLA (seeds/000_4e724676378177d8.txt, Table 1) compares against NAVSIM's rows, among them the human
-expert (PDMS 94.8) and constant velocity (20.6). NAVSIM's ``ConstantVelocityAgent`` drives straight
+DynVLA (seeds/000_4e724676378177d8.txt, Table 1) lists the human expert (PDMS 94.8) among NAVSIM's
+rows; constant velocity (20.6 on navtest) is NAVSIM's own baseline. NAVSIM's ``ConstantVelocityAgent`` drives straight
 ahead at the current speed: poses ((i + 1) * 0.5 s * |v|, 0, 0). The noisy expert perturbs every pose of
 the expert's plan with independent Gaussian noise (default 0.5 m in x and y, 0.05 rad in heading).
 

@@ -1,0 +1,132 @@
+"""Decoding speed of the policy: batch-1 latency for K = 0 and K = 2, batched throughput, KV cache vs none.
+
+    python -m benchmarks.policy_decoding --preset small [--workdirs SFT_K0_DIR SFT_K2_DIR] [--reps 20]
+
+For each horizon K (default 0 and 2) it times, after compilation:
+  * batch-1 latency of one plan (prefill + KV-cache decode + format check + FAST decode), median of
+    ``--reps`` contexts;
+  * batched throughput (plans / s) at ``--batch`` contexts per call;
+  * the same batch-1 decode without a KV cache (the whole sequence re-run for every token), and the
+    speed-up of the cache.
+Given trained SFT workdirs (``--workdirs``, one per K, e.g. the ``--cot none`` and ``--cot dynamics``
+runs) the policies are the trained ones, so sequence lengths are the real ones; without them the
+model is a freshly initialised one of the preset's size with constrained decoding (its action segment
+then runs until the FAST symbols are used up, so lengths are those of a random policy; reported).
+Prints one JSON object (also written to ``--out``). A benchmark, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dynvla_jax.actions import fast, fast_jax, synthetic
+from dynvla_jax.models import dynamics_tokenizer as dt
+from dynvla_jax.models import policy as policy_lib
+from dynvla_jax.policy import decoding, planner as planner_lib, vocab as vocab_lib
+from dynvla_jax.stages import sft
+from dynvla_jax.world import text
+
+
+def _random_planner(preset: str, horizon: int, seed: int = 0) -> planner_lib.Planner:
+  cfg = sft.get_config(preset)
+  tok = fast.fit(synthetic.trajectories(2048, seed=seed), cfg.fast)
+  vocab = vocab_lib.Vocab.create(dt.TokenizerConfig(), tok, len(text.WORDS), horizon)
+  model_cfg = dataclasses.replace(cfg.model, vocab_size=vocab.size, max_len=vocab.max_len)
+  params = policy_lib.init(model_cfg, jax.random.key(seed))
+  return planner_lib.Planner(model_cfg, params, vocab, fast_jax.tables(tok),
+                             decoding.DecodeConfig(constrained=True))
+
+
+def _observations(p: planner_lib.Planner, n: int, seed: int = 0) -> planner_lib.Observation:
+  rng = np.random.default_rng(seed)
+  h, w = p.config.image_size
+  return planner_lib.Observation(
+      images=rng.integers(0, 256, (n, p.config.num_frames, h, w, 3), dtype=np.uint8),
+      instruction=rng.integers(1, p.vocab.num_words, (n, p.config.text_len - 1)).astype(np.int32),
+      ego_state=(rng.normal(size=(n, 5)) * [3, 0.2, 1, 0.5, 0.1] + [8, 0, 0, 0, 0]).astype(np.float32))
+
+
+def _take(obs: planner_lib.Observation, idx) -> planner_lib.Observation:
+  return jax.tree.map(lambda x: np.asarray(x)[idx], obs)
+
+
+def _time(fn, reps: int) -> list[float]:
+  fn(0)  # compile
+  out = []
+  for i in range(reps):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(i))
+    out.append(time.perf_counter() - t0)
+  return out
+
+
+def bench(p: planner_lib.Planner, reps: int, batch: int) -> dict[str, float]:
+  obs = _observations(p, max(reps, batch))
+  lat = _time(lambda i: p.plan(_take(obs, [i])).trajectory, reps)
+  big = _take(obs, np.arange(batch))
+  thr = _time(lambda i: p.plan(big).trajectory, max(3, reps // 4))
+  lengths = p.plan(big).length
+  model = policy_lib.Policy(p.config)
+
+  @jax.jit
+  def recompute(images, instruction, ego, key):
+    txt = planner_lib.text_ids(p.vocab, instruction)
+    gen = decoding.generate_recompute(model, p.params, p.vocab, images, txt, ego, key, p.decode)
+    return planner_lib.decode_plan(p.vocab, p.tables, gen).trajectory
+
+  def one_recompute(i):
+    o = _take(obs, [i])
+    return recompute(jnp.asarray(o.images), jnp.asarray(o.instruction), jnp.asarray(o.ego_state),
+                     jax.random.key(0))
+
+  rec = _time(one_recompute, max(3, reps // 2))
+  return {"latency_ms_batch1": float(np.median(lat) * 1e3),
+          "throughput_plans_per_s": float(batch / np.median(thr)),
+          "recompute_latency_ms_batch1": float(np.median(rec) * 1e3),
+          "kv_cache_speedup": float(np.median(rec) / np.median(lat)),
+          "mean_generated_tokens": float(np.mean(lengths)), "prefix_len": p.config.prefix_len,
+          "max_len": p.vocab.max_len}
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--preset", default="small", help="SFT preset whose model size is timed (random init)")
+  ap.add_argument("--horizons", default="0,2", help="K values (random-init mode)")
+  ap.add_argument("--workdirs", nargs="*", default=[], help="trained SFT workdirs instead of random init")
+  ap.add_argument("--reps", type=int, default=20)
+  ap.add_argument("--batch", type=int, default=64)
+  ap.add_argument("--out", default="", help="also write the JSON here")
+  args = ap.parse_args(argv)
+  runs = {}
+  if args.workdirs:
+    for wd in args.workdirs:
+      p, assets = sft.load(wd)
+      runs[f"K={p.vocab.horizon} ({wd})"] = bench(p, args.reps, args.batch)
+  else:
+    for k in (int(x) for x in args.horizons.split(",")):
+      runs[f"K={k}"] = bench(_random_planner(args.preset, k), args.reps, args.batch)
+  lat = {k.split(" ")[0]: v["latency_ms_batch1"] for k, v in runs.items()}
+  out = {"benchmark": "policy_decoding", "preset": args.preset, "trained": bool(args.workdirs),
+         "device": str(jax.devices()[0]), "machine": platform.processor() or platform.machine(),
+         "runs": runs}
+  if "K=0" in lat and "K=2" in lat:
+    out["latency_ratio_k2_over_k0"] = lat["K=2"] / lat["K=0"]
+  text_out = json.dumps(out, indent=1)
+  print(text_out)
+  if args.out:
+    with open(args.out, "w") as f:
+      f.write(text_out)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
