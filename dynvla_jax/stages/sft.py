@@ -93,7 +93,9 @@ class SFTEvalConfig:
 
   batch_size: int = 64  # contexts per decode call
   temperature: float = 0.0  # decoding (0 = greedy, the paper's evaluation)
-  constrained: bool = False  # format-constrained decoding (off: validity measures what the model learnt)
+  # Format-constrained decoding for the scored plans (on: every plan decodes; a free-running pass is
+  # still made and reported under "unconstrained", whose validity measures what the model learnt).
+  constrained: bool = True
   latency_samples: int = 8  # batch-1 plans timed for the latency figure
 
   def __post_init__(self):
@@ -161,11 +163,12 @@ def _tiny() -> SFTConfig:
 def _small() -> SFTConfig:
   """The CPU demo (<= 8 minutes per run on 2 cores, world generation included)."""
   # Trained from scratch, a small model needs a larger step than the paper's 1e-4 (which fine-tunes a
-  # pretrained 8B model): 1e-3 with the paper's schedule shape.
+  # pretrained 8B model): 1e-3 with the paper's schedule shape. Batch 16: in a fixed CPU budget more
+  # updates beat bigger batches (1500 x 16 trains in ~6.5 min at ~4 steps/s).
   return SFTConfig(model=_model("small", "S"), fast=fast.get_config("small"),
                    data=SFTDataConfig(world_preset="small"),
                    optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
-                   loop=config_lib.LoopConfig(steps=1500, batch_size=32, log_every=50, ckpt_every=500))
+                   loop=config_lib.LoopConfig(steps=1500, batch_size=16, log_every=50, ckpt_every=500))
 
 
 def _base() -> SFTConfig:
@@ -440,29 +443,23 @@ def load(workdir: str, step: int | None = None, decode: decoding.DecodeConfig | 
 
 
 # Evaluation -----------------------------------------------------------------------------------------
-def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg: SFTEvalConfig
-             ) -> dict[str, Any]:
-  """PDMS + sub-scores (overall, per family), ADE, validity, dynamics-token accuracy, batch-1 latency."""
-  n = len(data)
-  bs = eval_cfg.batch_size
-  trajs, valid, vformat, dyn = [], [], [], []
-  for s in tqdm(range(0, n, bs), desc="evaluate", leave=False):
-    idx = np.minimum(np.arange(s, s + bs), n - 1)  # pad the last batch: one compiled shape
-    real = np.arange(s, s + bs) < n
-    obs = planner_lib.Observation(images=data.images[idx], instruction=data.instruction[idx],
-                                  ego_state=data.ego_state[idx])
-    p = planner.plan(obs)
-    trajs.append(p.trajectory[real])
-    valid.append(p.valid[real])
-    vformat.append(p.valid_format[real])
-    dyn.append(p.dynamics[real])
-  traj = np.concatenate(trajs)
-  valid, vformat, dyn = np.concatenate(valid), np.concatenate(vformat), np.concatenate(dyn)
+def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg: SFTEvalConfig, *,
+             unconstrained: bool = True) -> dict[str, Any]:
+  """PDMS + sub-scores (overall, per family), ADE, validity, dynamics-token accuracy, batch-1 latency.
+
+  With constrained decoding and ``unconstrained`` a second, free-running pass is scored too.
+  """
+  traj, valid, vformat, dyn = decode_all(planner, data, eval_cfg.batch_size)
   result = baselines.evaluate(traj, samples)
   cv = baselines.evaluate(np.asarray(baselines.constant_velocity(jnp.asarray(data.ego_state))), samples)
   out = {"overall": result["overall"], "per_family": result["per_family"], "count": result["count"],
-         "validity": float(valid.mean()), "format_validity": float(vformat.mean()),
-         "constant_velocity": cv["overall"]}
+         "decoding": dataclasses.asdict(planner.decode), "validity": float(valid.mean()),
+         "format_validity": float(vformat.mean()), "constant_velocity": cv["overall"]}
+  if planner.decode.constrained and unconstrained:  # what the model produces without the format mask
+    free = dataclasses.replace(planner, decode=dataclasses.replace(planner.decode, constrained=False))
+    f_traj, f_valid, f_format, _ = decode_all(free, data, eval_cfg.batch_size)
+    out["unconstrained"] = {"validity": float(f_valid.mean()), "format_validity": float(f_format.mean()),
+                            "overall": baselines.evaluate(f_traj, samples)["overall"]}
   k = planner.vocab.num_dyn_tokens
   if k:
     truth = data.dynamics[:, :k]
@@ -483,6 +480,24 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
   return out
 
 
+def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+  """Plans of every context of ``data``: (trajectory [N, 8, 3], valid [N], format valid [N], dynamics)."""
+  n = len(data)
+  trajs, valid, vformat, dyn = [], [], [], []
+  for s in tqdm(range(0, n, batch_size), desc="evaluate", leave=False):
+    idx = np.minimum(np.arange(s, s + batch_size), n - 1)  # pad the last batch: one compiled shape
+    real = np.arange(s, s + batch_size) < n
+    obs = planner_lib.Observation(images=data.images[idx], instruction=data.instruction[idx],
+                                  ego_state=data.ego_state[idx])
+    p = planner.plan(obs)
+    trajs.append(p.trajectory[real])
+    valid.append(p.valid[real])
+    vformat.append(p.valid_format[real])
+    dyn.append(p.dynamics[real])
+  return tuple(np.concatenate(x) for x in (trajs, valid, vformat, dyn))
+
+
 def measure_latency(planner: planner_lib.Planner, data: SFTData, samples: int) -> float | None:
   """Median wall time of one batch-1 plan (after compilation), in ms."""
   if samples < 1:
@@ -501,6 +516,11 @@ def measure_latency(planner: planner_lib.Planner, data: SFTData, samples: int) -
 
 # Stage entry point ----------------------------------------------------------------------------------
 OUTPUTS = ("summary.json", "fast")
+
+
+def eval_keys(config: Any) -> tuple[str, ...]:
+  """Evaluation settings do not change training: a finished run may be re-evaluated with new ones."""
+  return tuple(k for k in config_lib.flatten(config) if k.startswith("eval."))
 
 
 def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
@@ -541,7 +561,8 @@ def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
   ``ds``: the data source (default the built-in world of ``config.data.world_preset``).
   """
   t_start = time.perf_counter()
-  resumed = loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS)
+  resumed = loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS,
+                      resumable=loop.RESUMABLE_KEYS + eval_keys(config))
   if resumed:  # the run must continue with the token layout it started with
     old_assets, _ = checkpoints.load_assets(workdir)
     _, _, ident = load_tokenizer(config)

@@ -57,9 +57,14 @@ class OptimConfig:
   grad_clip: float = 1.0  # clip the global gradient norm to this (0 disables)
   # Params whose path matches one of these regexes are frozen (zero updates), e.g. the tokenizer in SFT.
   freeze: tuple[str, ...] = ()
+  # Average the gradients of this many consecutive steps before one update (optax.MultiSteps); the
+  # learning-rate schedule then counts updates, i.e. steps / grad_accum (paper RFT: 6).
+  grad_accum: int = 1
 
   def __post_init__(self):
     n = "OptimConfig"
+    _check(isinstance(self.grad_accum, int) and self.grad_accum >= 1, n, "grad_accum", "an int >= 1",
+           self.grad_accum)
     _check(0.0 < self.peak_lr < 1.0, n, "peak_lr", "a float in (0, 1)", self.peak_lr)
     _check(isinstance(self.warmup_steps, int) and self.warmup_steps >= 0, n, "warmup_steps", "an int >= 0",
            self.warmup_steps)

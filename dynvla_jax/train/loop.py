@@ -54,8 +54,12 @@ class Task:
   progress_keys: tuple[str, ...] = ("loss",)  # shown in the progress bar
   inference_params: Callable[[state_lib.TrainState], Params] = lambda s: s.params  # the "params" item
   assets: Mapping[str, Any] = dataclasses.field(default_factory=dict)  # JSON stored with each checkpoint
-  # Optional host batch handed to ``init`` as a second (jit) argument, for data-dependent inits.
+  # Optional host batch handed to ``init`` as a second (jit) argument, for data-dependent inits (or
+  # weights loaded from an earlier stage: passed as arguments, they never become compile-time constants).
   init_batch: Callable[[], Any] | None = None
+  # Optional replacement of the standard step: (tx, lr_schedule) -> pure (state, batch, rng) -> (state,
+  # metrics), e.g. RFT's rollout + inner updates. ``loss`` / ``post_update`` are then unused by the loop.
+  train_step: Callable[[Any, Any], Callable] | None = None
 
 
 @dataclasses.dataclass
@@ -118,7 +122,10 @@ def train(task: Task, optim: config_lib.OptimConfig, loop: config_lib.LoopConfig
       raise ValueError(f"checkpoint {start}: expected state.step == {start}, got {int(state.step)}")
 
   traces = [0]
-  raw_step = state_lib.make_train_step(task.loss, tx, lr, task.post_update)
+  if task.train_step is not None:
+    raw_step = task.train_step(tx, lr)
+  else:
+    raw_step = state_lib.make_train_step(task.loss, tx, lr, task.post_update)
 
   def counted_step(*args):
     traces[0] += 1  # runs at trace time only: counts compilations

@@ -58,8 +58,12 @@ def schedule(cfg: config_lib.OptimConfig, total_steps: int) -> optax.Schedule:
 
 
 def make(cfg: config_lib.OptimConfig, total_steps: int) -> optax.GradientTransformation:
-  """The optax transformation for ``total_steps`` (``cfg.decay_steps`` overrides the schedule length)."""
-  lr = schedule(cfg, total_steps)
+  """The optax transformation for ``total_steps`` (``cfg.decay_steps`` overrides the schedule length).
+
+  With ``cfg.grad_accum`` = k > 1 the whole chain is wrapped in ``optax.MultiSteps``: k steps' gradients
+  are averaged into one update, and the schedule runs over total_steps / k updates.
+  """
+  lr = schedule(cfg, max(1, total_steps // cfg.grad_accum))
 
   def decay_mask(params):
     no_decay = path_mask(params, cfg.no_decay)
@@ -73,4 +77,6 @@ def make(cfg: config_lib.OptimConfig, total_steps: int) -> optax.GradientTransfo
       frozen = path_mask(params, cfg.freeze)
       return jax.tree.map(lambda f: "frozen" if f else "trained", frozen)
     tx = optax.multi_transform({"trained": tx, "frozen": optax.set_to_zero()}, labels)
+  if cfg.grad_accum > 1:
+    tx = optax.MultiSteps(tx, every_k_schedule=cfg.grad_accum)
   return tx

@@ -1,0 +1,442 @@
+"""Stage 3 of DynVLA: reinforcement fine-tuning with GRPO on the PDM Score (paper Section 3.3, App. B).
+
+``main(config, workdir)`` starts from a finished SFT workdir (``data.sft_dir``), fine-tunes the policy
+with GRPO and evaluates it on the test split exactly as the SFT stage does (same samples, greedy
+decoding), so the two summaries compare directly.
+
+One train step (``make_train_step``), compiled once:
+  1. rollout: for each of the B contexts, G sequences are sampled from the current policy; the context
+     is prefilled once and the decode loop is vmapped over the G keys (``decoding.generate_group``);
+  2. reward r = w_traj r_traj + w_fmt r_fmt: r_fmt = 1 for a sequence in the format
+     [BOD, D.., EOD, BOA, A.., EOA] (or [BOA, A.., EOA] without CoT), r_traj its PDM Score from the JAX
+     scorer (``metrics.pdm.pdm_score_group_one``, vmapped over contexts); a malformed sequence, or one
+     whose FAST ids do not decode, gets r_traj = 0; a non-finite trajectory or score also gets 0 and is
+     counted (``reward/non_finite``);
+  3. advantages per group A = (r - mean) / (std + eps), and exactly 0 for a group whose rewards are all
+     equal (such a group contributes no policy gradient; its share is logged);
+  4. ``grpo.inner_updates`` (mu) AdamW updates on the same rollouts of the objective
+        -mean_seq [ mean_tok( min(rho A, clip(rho, 1 - eps, 1 + eps) A) - beta KL_k3 ) ]
+     with rho = exp(clip(logp - logp_old)) against the log-probs stored at rollout time and the k3
+     estimator KL = exp(d) - d - 1, d = logp_ref - logp, to the frozen SFT reference (fp32 log-probs,
+     log-ratios clipped before exp).
+The reference params live in the train state's ``extra`` (frozen, checkpointed with it), so a resumed
+run continues bit-exactly.
+
+``grpo_objective`` is the loss as a pure function of log-probs (tested against a hand computation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from dynvla_jax.actions import fast
+from dynvla_jax.actions import fast_jax
+from dynvla_jax.metrics import pdm
+from dynvla_jax.models import policy as policy_lib
+from dynvla_jax.policy import decoding
+from dynvla_jax.policy import planner as planner_lib
+from dynvla_jax.policy import vocab as vocab_lib
+from dynvla_jax.stages import sft
+from dynvla_jax.train import checkpoints
+from dynvla_jax.train import config as config_lib
+from dynvla_jax.train import loop
+from dynvla_jax.train import metrics as metrics_lib
+from dynvla_jax.world import config as wconfig
+from dynvla_jax.world import dataset
+
+STAGE = "rft"
+
+
+# Configs --------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class GRPOConfig:
+  """The GRPO objective and its rollouts (paper Section 3.3; DeepSeekMath's GRPO)."""
+
+  group: int = 8  # G sequences sampled per context
+  beta: float = 1e-3  # KL coefficient to the SFT reference (paper: 1e-3)
+  clip_eps: float = 0.2  # importance-ratio clip epsilon
+  traj_weight: float = 1.0  # weight of r_traj (the PDMS)
+  fmt_weight: float = 1.0  # lambda_fmt, weight of the format reward (paper: 1.0)
+  inner_updates: int = 1  # mu: optimizer updates per batch of rollouts
+  temperature: float = 1.0  # rollout sampling temperature
+  top_k: int = 0  # rollout top-k (0 = off)
+  top_p: float = 1.0  # rollout nucleus (1 = off)
+  adv_eps: float = 1e-4  # added to the group std
+  log_ratio_clip: float = 20.0  # |log rho| and |d| are clipped to this before exp
+
+  def __post_init__(self):
+    checks = (("group", isinstance(self.group, int) and self.group >= 2, "an int >= 2"),
+              ("beta", self.beta >= 0, "a float >= 0"), ("clip_eps", 0 < self.clip_eps < 1, "a float in (0, 1)"),
+              ("traj_weight", self.traj_weight >= 0, "a float >= 0"),
+              ("fmt_weight", self.fmt_weight >= 0, "a float >= 0"),
+              ("inner_updates", isinstance(self.inner_updates, int) and self.inner_updates >= 1, "an int >= 1"),
+              ("temperature", 0 < self.temperature <= 10, "a float in (0, 10] (GRPO samples)"),
+              ("adv_eps", self.adv_eps > 0, "a float > 0"), ("log_ratio_clip", self.log_ratio_clip > 0, "> 0"))
+    for name, ok, allowed in checks:
+      if not ok:
+        raise ValueError(f"GRPOConfig.{name}: expected {allowed}, got {getattr(self, name)!r}")
+
+  def decode_config(self) -> decoding.DecodeConfig:
+    return decoding.DecodeConfig(temperature=self.temperature, top_k=self.top_k, top_p=self.top_p)
+
+
+@dataclasses.dataclass(frozen=True)
+class RFTDataConfig:
+  sft_dir: str = ""  # the finished SFT workdir to start from (--sft on the CLI)
+  num_train: int = 0  # train contexts in the rollout pool (0: the SFT run's num_train)
+  num_test: int = 0  # test samples evaluated (0: the SFT run's, so the summaries compare)
+  world_cache_dir: str = ""  # read / fill the world's shard cache here
+
+  def __post_init__(self):
+    if self.num_train < 0 or self.num_test < 0:
+      raise ValueError(f"RFTDataConfig.num_train/num_test: expected ints >= 0, got "
+                       f"{(self.num_train, self.num_test)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RFTConfig:
+  name: str = STAGE
+  world_preset: str = "small"  # must be the SFT run's world preset
+  grpo: GRPOConfig = GRPOConfig()
+  data: RFTDataConfig = RFTDataConfig()
+  # Paper: AdamW (0.9, 0.95), cosine, 500 warm-up steps, peak 2e-6, batch 6 with gradient accumulation 6.
+  optim: config_lib.OptimConfig = config_lib.OptimConfig(peak_lr=2e-6, warmup_steps=500, grad_accum=6)
+  loop: config_lib.LoopConfig = config_lib.LoopConfig(steps=36_000, batch_size=6)
+  eval: sft.SFTEvalConfig = sft.SFTEvalConfig()
+
+  def __post_init__(self):
+    if self.world_preset not in wconfig.PRESETS:
+      raise ValueError(f"RFTConfig.world_preset: expected one of {wconfig.PRESETS}, got {self.world_preset!r}")
+
+
+def _tiny() -> RFTConfig:
+  return RFTConfig(world_preset="tiny", grpo=GRPOConfig(group=4),
+                   data=RFTDataConfig(num_train=32, num_test=16),
+                   optim=config_lib.OptimConfig(peak_lr=1e-4, warmup_steps=2),
+                   loop=config_lib.LoopConfig(steps=10, batch_size=2, log_every=5, ckpt_every=5),
+                   eval=sft.SFTEvalConfig(batch_size=16, latency_samples=0))
+
+
+def _small() -> RFTConfig:
+  """The CPU demo (<= 5 minutes per run on 2 cores): more, larger steps than the paper's 8B fine-tune."""
+  return RFTConfig(world_preset="small", grpo=GRPOConfig(group=8),
+                   data=RFTDataConfig(num_train=1024),
+                   optim=config_lib.OptimConfig(peak_lr=2e-5, warmup_steps=20),
+                   loop=config_lib.LoopConfig(steps=200, batch_size=4, log_every=10, ckpt_every=100))
+
+
+def _base() -> RFTConfig:
+  return RFTConfig(world_preset="base", optim=config_lib.OptimConfig(peak_lr=5e-6, warmup_steps=200),
+                   loop=config_lib.LoopConfig(steps=6000, batch_size=16, log_every=50, ckpt_every=1000))
+
+
+def _paper() -> RFTConfig:
+  """Appendix B: 6k updates of batch 6 x gradient accumulation 6, peak 2e-6, 500 warm-up, KL 1e-3."""
+  return RFTConfig(world_preset="paper")
+
+
+PRESETS = config_lib.Presets(STAGE)
+PRESETS.register("tiny", _tiny)
+PRESETS.register("small", _small)
+PRESETS.register("base", _base)
+PRESETS.register("paper", _paper)
+PRESETS.register("debug", _tiny)
+
+
+def get_config(preset: str, **overrides: Any) -> RFTConfig:
+  return PRESETS.get(preset, **overrides)
+
+
+# The objective --------------------------------------------------------------------------------------
+def group_advantages(rewards: jax.Array, eps: float) -> tuple[jax.Array, jax.Array]:
+  """Rewards [B, G] -> (advantages [B, G], zero-advantage groups bool [B]).
+
+  A = (r - mean) / (std + eps) per group; a group whose rewards are all equal gets exactly 0.
+  """
+  mean = jnp.mean(rewards, axis=1, keepdims=True)
+  std = jnp.std(rewards, axis=1, keepdims=True)
+  same = jnp.max(rewards, axis=1) == jnp.min(rewards, axis=1)
+  adv = jnp.where(same[:, None], 0.0, (rewards - mean) / (std + eps))
+  return adv, same
+
+
+def k3_kl(logp: jax.Array, ref_logp: jax.Array, clip: float = 20.0) -> jax.Array:
+  """k3 estimator of KL(pi || pi_ref) per token: exp(d) - d - 1, d = logp_ref - logp (>= 0, 0 at equality)."""
+  d = jnp.clip(ref_logp - logp, -clip, clip)
+  return jnp.exp(d) - d - 1.0
+
+
+def grpo_objective(logp: jax.Array, old_logp: jax.Array, ref_logp: jax.Array, adv: jax.Array,
+                   mask: jax.Array, *, clip_eps: float, beta: float, log_ratio_clip: float = 20.0
+                   ) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """The GRPO loss (to minimise) of N sequences.
+
+  Args:
+    logp, old_logp, ref_logp: per-token log-probs [N, L] under the current, the rollout-time and the
+      reference policy.
+    adv: per-sequence advantages [N].
+    mask: [N, L] tokens that belong to each sequence (up to and including EOA).
+
+  Returns:
+    (loss, {"kl", "clip_fraction", "ratio"}) with the loss
+    -mean_n[ sum_t m (min(rho A, clip(rho) A) - beta k3) / sum_t m ].
+  """
+  m = mask.astype(jnp.float32)
+  ratio = jnp.exp(jnp.clip(logp - old_logp, -log_ratio_clip, log_ratio_clip))
+  a = adv[:, None]
+  pg = jnp.minimum(ratio * a, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * a)
+  kl = k3_kl(logp, ref_logp, log_ratio_clip)
+  per_token = pg - beta * kl
+  count = jnp.maximum(jnp.sum(m, axis=1), 1.0)
+  per_seq = jnp.sum(per_token * m, axis=1) / count
+  total = jnp.maximum(jnp.sum(m), 1.0)
+  aux = {"kl": jnp.sum(kl * m) / total,
+         "clip_fraction": jnp.sum((jnp.abs(ratio - 1.0) > clip_eps) * m) / total,
+         "ratio": jnp.sum(ratio * m) / total}
+  return -jnp.mean(per_seq), aux
+
+
+# Data -----------------------------------------------------------------------------------------------
+@struct.dataclass
+class RFTBatch:
+  images: Any  # uint8 [B, 2, H, W, 3]
+  text: Any  # int32 [B, text_len] policy ids (words + BOS)
+  ego_state: Any  # float32 [B, 5]
+  reference: Any  # float32 [B, 8, 3] expert plan (the PDM reference)
+  scene: Any  # world.schema.Scene [B]
+
+
+@dataclasses.dataclass
+class Contexts:
+  """The rollout pool on the host."""
+
+  images: np.ndarray
+  instruction: np.ndarray
+  ego_state: np.ndarray
+  reference: np.ndarray
+  scene: Any
+
+  def __len__(self) -> int:
+    return self.images.shape[0]
+
+  @classmethod
+  def from_samples(cls, s: Any) -> "Contexts":
+    return cls(images=np.asarray(s.images)[:, :2].copy(), instruction=np.asarray(s.instruction, np.int32),
+               ego_state=np.asarray(s.ego_state, np.float32), reference=np.asarray(s.trajectory, np.float32),
+               scene=jax.tree.map(np.asarray, s.scene))
+
+  def batch(self, idx: np.ndarray, vocab: vocab_lib.Vocab) -> RFTBatch:
+    txt = np.concatenate([self.instruction[idx] + vocab.word_offset,
+                          np.full((len(idx), 1), vocab_lib.BOS, np.int32)], axis=1).astype(np.int32)
+    return RFTBatch(images=self.images[idx], text=txt, ego_state=self.ego_state[idx],
+                    reference=self.reference[idx], scene=jax.tree.map(lambda x: x[idx], self.scene))
+
+
+# The train step -------------------------------------------------------------------------------------
+def score_rewards(trajectory: jax.Array, valid: jax.Array, valid_format: jax.Array, batch: RFTBatch,
+                  grpo: GRPOConfig) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+  """Rewards of G plans per context: trajectories [B, G, 8, 3], flags [B, G] -> (r, r_traj, r_fmt, finite).
+
+  r_traj is the PDMS, 0 for a sequence that is malformed or does not decode; a non-finite plan or score
+  also gets 0 and ``finite`` False (counted by the caller).
+  """
+  finite_traj = jnp.all(jnp.isfinite(trajectory), axis=(-2, -1))
+  result, _ = jax.vmap(pdm.pdm_score_group_one)(jnp.where(finite_traj[..., None, None], trajectory, 0.0),
+                                               batch.ego_state, batch.scene, batch.reference)
+  finite = finite_traj & jnp.isfinite(result.pdms)
+  r_traj = jnp.where(valid & finite, result.pdms, 0.0)
+  r_fmt = valid_format.astype(jnp.float32)
+  return grpo.traj_weight * r_traj + grpo.fmt_weight * r_fmt, r_traj, r_fmt, finite
+
+
+def rollout(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables,
+            grpo: GRPOConfig, params: Any, ref_params: Any, batch: RFTBatch, key: jax.Array
+            ) -> tuple[dict[str, jax.Array], dict[str, jax.Array]]:
+  """G sampled sequences per context with advantages and reference log-probs (no gradient), and metrics.
+
+  Rows of the returned arrays are (context, sample) pairs, context-major (each group contiguous).
+  """
+  g = grpo.group
+  keys = jax.random.split(key, g)
+  gen = decoding.generate_group(model, params, vocab, batch.images, batch.text, batch.ego_state, keys,
+                                grpo.decode_config())  # [B, G, L]
+  plan = planner_lib.decode_plan(vocab, tables, gen)
+  reward, r_traj, r_fmt, finite = score_rewards(plan.trajectory, plan.valid, plan.valid_format, batch, grpo)
+  adv, same = group_advantages(reward, grpo.adv_eps)
+  b, length = gen.tokens.shape[0], gen.tokens.shape[-1]
+  rep = lambda x: jnp.repeat(x, g, axis=0)  # noqa: E731  context of every (b, g) row, b-major
+  tokens = gen.tokens.reshape(b * g, length)
+  ref_logp = decoding.sequence_logps(model, ref_params, rep(batch.images), rep(batch.text),
+                                     rep(batch.ego_state), tokens)
+  mask = jnp.arange(length)[None] < gen.length.reshape(-1)[:, None]
+  out = {"tokens": tokens, "old_logp": gen.logps.reshape(b * g, length), "ref_logp": ref_logp,
+         "adv": adv.reshape(-1), "mask": mask}
+  metrics = {"reward/mean": jnp.mean(reward), "reward/pdms": jnp.mean(r_traj),
+             "reward/format": jnp.mean(r_fmt), "reward/valid": jnp.mean(plan.valid.astype(jnp.float32)),
+             "reward/non_finite": jnp.mean((~finite).astype(jnp.float32)),
+             "groups/zero_advantage": jnp.mean(same.astype(jnp.float32)),
+             "rollout/length": jnp.mean(gen.length.astype(jnp.float32))}
+  return jax.lax.stop_gradient(out), metrics
+
+
+def make_loss(model: policy_lib.Policy, grpo: GRPOConfig):
+  """The GRPO loss of a rollout as a function of params: (params, roll, batch) -> (loss, aux)."""
+
+  def loss_fn(params, roll, batch: RFTBatch):
+    g = grpo.group
+    rep = lambda x: jnp.repeat(x, g, axis=0)  # noqa: E731
+    logits = model.apply({"params": params}, rep(batch.images), rep(batch.text), rep(batch.ego_state),
+                         roll["tokens"])
+    logp_all = jax.nn.log_softmax(logits, axis=-1)
+    onehot = jax.nn.one_hot(roll["tokens"], logits.shape[-1], dtype=logp_all.dtype)
+    logp = jnp.sum(onehot * logp_all, axis=-1)
+    loss, aux = grpo_objective(logp, roll["old_logp"], roll["ref_logp"], roll["adv"], roll["mask"],
+                               clip_eps=grpo.clip_eps, beta=grpo.beta, log_ratio_clip=grpo.log_ratio_clip)
+    m = roll["mask"].astype(jnp.float32)
+    ent = -jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1)
+    aux["entropy"] = jnp.sum(ent * m) / jnp.maximum(jnp.sum(m), 1.0)
+    return loss, aux
+
+  return loss_fn
+
+
+def make_train_step(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables,
+                    grpo: GRPOConfig):
+  """(tx, lr) -> the pure RFT step (state, batch, rng) -> (state, metrics) for ``loop.Task.train_step``."""
+  loss_fn = make_loss(model, grpo)
+
+  def factory(tx, lr):
+    def step(state, batch, rng):
+      rng = jax.random.fold_in(rng, state.step)
+      roll, roll_metrics = rollout(model, vocab, tables, grpo, state.params, state.extra["ref"], batch, rng)
+
+      def update(carry, _):
+        params, opt_state = carry
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, roll, batch)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        gnorm = optax.tree.norm(grads)
+        return (optax.apply_updates(params, updates), opt_state), (loss, aux, gnorm)
+
+      (params, opt_state), (losses, auxs, gnorms) = jax.lax.scan(
+          update, (state.params, state.opt_state), None, length=grpo.inner_updates)
+      metrics = {**roll_metrics, "loss": losses[-1], "grad_norm": gnorms[-1],
+                 **{f"grpo/{k}": v[-1] for k, v in auxs.items()},
+                 "param_norm": optax.tree.norm(params)}
+      if lr is not None:
+        metrics["lr"] = lr(state.step)
+      return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    return step
+
+  return factory
+
+
+# The stage ------------------------------------------------------------------------------------------
+def load_sft(sft_dir: str) -> tuple[planner_lib.Planner, dict[str, Any], sft.SFTConfig]:
+  """The SFT policy to start from; ValueError naming what was found when ``sft_dir`` is not an SFT run."""
+  if not sft_dir:
+    raise ValueError("RFT needs a finished SFT workdir: pass --sft SFTDIR (a python -m experiments.sft workdir)")
+  try:
+    assets, _ = checkpoints.load_assets(sft_dir)
+  except FileNotFoundError as e:
+    raise ValueError(f"--sft {sft_dir!r}: expected a finished SFT workdir, found no checkpoint ({e})") from e
+  if assets.get("stage") != sft.STAGE:
+    raise ValueError(f"--sft {sft_dir!r}: expected a stage 'sft' checkpoint, got stage {assets.get('stage')!r}")
+  planner, assets = sft.load(sft_dir)
+  return planner, assets, config_lib.from_dict(sft.SFTConfig, assets["stage_config"])
+
+
+OUTPUTS = ("summary.json", "fast")
+
+
+def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
+         ds: dataset.DrivingDataset | None = None) -> dict[str, Any]:
+  """Fine-tune (or resume) in ``workdir`` from ``config.data.sft_dir``; evaluate on test; write summary.json."""
+  t_start = time.perf_counter()
+  base, sft_assets, sft_cfg = load_sft(config.data.sft_dir)
+  if sft_cfg.data.world_preset != config.world_preset:
+    raise ValueError(f"RFTConfig.world_preset: expected the SFT run's world preset "
+                     f"{sft_cfg.data.world_preset!r}, got {config.world_preset!r}")
+  loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS,
+                      resumable=loop.RESUMABLE_KEYS + sft.eval_keys(config))
+  sft_dir = config.data.sft_dir
+  # A self-contained workdir: the FAST tokenizer travels with the fine-tuned policy.
+  fast_src = sft_assets["fast_dir"] if os.path.isabs(sft_assets["fast_dir"]) else os.path.join(
+      sft_dir, sft_assets["fast_dir"])
+  fast_tok = fast.load(fast_src)
+  if not os.path.exists(os.path.join(workdir, "fast", fast.META_FILE)):
+    shutil.rmtree(os.path.join(workdir, "fast"), ignore_errors=True)
+    fast_tok.save(os.path.join(workdir, "fast"))
+  sft_cfg = dataclasses.replace(sft_cfg, data=dataclasses.replace(
+      sft_cfg.data, world_cache_dir=config.data.world_cache_dir or sft_cfg.data.world_cache_dir))
+  ds = ds or sft.world_dataset(sft_cfg)
+  n_train = config.data.num_train or sft_cfg.data.num_train or sft_cfg.world_config().num_train
+  contexts = Contexts.from_samples(sft.load_samples(ds, "train", n_train))
+  t_data = time.perf_counter() - t_start
+
+  vocab, model_cfg = base.vocab, base.config
+  model = policy_lib.Policy(model_cfg)
+  assets = {**sft_assets, "stage": config.name, "fast_dir": "fast", "sft_dir": os.path.abspath(sft_dir),
+            "stage_config": config_lib.to_dict(sft_cfg), "rft_config": config_lib.to_dict(config)}
+  sft_params = jax.device_get(base.params)
+
+  def init(rng, params):
+    del rng
+    return params, {"ref": params}
+
+  n = len(contexts)
+  task = loop.Task(
+      init=init, init_batch=lambda: sft_params, loss=None,
+      batch=lambda s: contexts.batch(sft.train_indices(n, s, config.loop.batch_size, config.loop.seed), vocab),
+      train_step=make_train_step(model, vocab, base.tables, config.grpo), loss_terms=("loss",),
+      progress_keys=("loss", "reward/mean", "reward/pdms", "reward/format", "grpo/kl"),
+      inference_params=lambda s: s.params, assets=assets)
+  optim = config.optim
+  if config.grpo.inner_updates > 1 and not optim.decay_steps:
+    optim = dataclasses.replace(optim, decay_steps=config.loop.steps * config.grpo.inner_updates)
+  result = loop.train(task, optim, config.loop, workdir)
+  t_train = time.perf_counter() - t_start - t_data
+
+  # Evaluation on the SFT run's test samples; the starting SFT policy is scored the same way beside it.
+  planner, _ = sft.load(workdir, decode=config.eval.decode_config())
+  tok, tok_params, tok_ident = sft.load_tokenizer(sft_cfg)
+  n_test = config.data.num_test or sft_cfg.data.num_test or sft_cfg.world_config().num_test
+  test_samples = sft.load_samples(ds, "test", n_test)
+  test = sft.build_split(sft_cfg, "test", n_test, tok, tok_params, tok_ident, fast_tok,
+                         sft_cfg.data.cache_dir or os.path.join(sft_dir, "data"), test_samples, ds)
+  summary = {"method": f"rft_{sft_cfg.cot}", "cot": sft_cfg.cot, "horizon": sft_cfg.k,
+             **sft.evaluate(planner, test_samples, test, config.eval)}
+  base = dataclasses.replace(base, decode=config.eval.decode_config())
+  before = sft.evaluate(base, test_samples, test, dataclasses.replace(config.eval, latency_samples=0),
+                        unconstrained=False)
+  summary["sft"] = {"overall": before["overall"], "per_family": before["per_family"],
+                    "validity": before["validity"], "format_validity": before["format_validity"]}
+  summary["pdms_gain"] = summary["overall"]["pdms"] - before["overall"]["pdms"]
+  rows = metrics_lib.read(os.path.join(workdir, metrics_lib.METRICS_FILE))
+  rates = [r["steps_per_sec"] for r in rows if isinstance(r.get("steps_per_sec"), (int, float))
+           and np.isfinite(r["steps_per_sec"])]
+  summary["training"] = {
+      "steps": config.loop.steps, "resumed_from": result.start_step, "num_traces": result.num_traces,
+      "first_step_seconds": result.first_step_seconds,
+      "steps_per_sec": float(np.median(rates)) if rates else None,
+      "curve": [{k: r[k] for k in ("step", "reward/mean", "reward/pdms", "reward/format", "grpo/kl")
+                 if k in r} for r in rows],
+      "data_seconds": t_data, "train_seconds": t_train, "train_contexts": n,
+  }
+  summary["training"]["total_seconds"] = time.perf_counter() - t_start
+  tmp = os.path.join(workdir, "summary.json.tmp")
+  with open(tmp, "w") as f:
+    json.dump(summary, f, indent=2)
+  os.replace(tmp, os.path.join(workdir, "summary.json"))
+  return summary
