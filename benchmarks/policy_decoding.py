@@ -36,7 +36,7 @@ from dynvla_jax.stages import sft
 from dynvla_jax.world import text
 
 
-def _random_planner(preset: str, horizon: int, seed: int = 0) -> planner_lib.Planner:
+def random_planner(preset: str, horizon: int, seed: int = 0) -> planner_lib.Planner:
   cfg = sft.get_config(preset)
   tok = fast.fit(synthetic.trajectories(2048, seed=seed), cfg.fast)
   vocab = vocab_lib.Vocab.create(dt.TokenizerConfig(), tok, len(text.WORDS), horizon)
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
       runs[f"K={p.vocab.horizon} ({wd})"] = bench(p, args.reps, args.batch)
   else:
     for k in (int(x) for x in args.horizons.split(",")):
-      runs[f"K={k}"] = bench(_random_planner(args.preset, k), args.reps, args.batch)
+      runs[f"K={k}"] = bench(random_planner(args.preset, k), args.reps, args.batch)
   lat = {k.split(" ")[0]: v["latency_ms_batch1"] for k, v in runs.items()}
   out = {"benchmark": "policy_decoding", "preset": args.preset, "trained": bool(args.workdirs),
          "device": str(jax.devices()[0]), "machine": platform.processor() or platform.machine(),

@@ -18,3 +18,26 @@ def tiny_batch(tiny_world_cfg):
   """The first 16 test samples (two per family) of the tiny world."""
   from dynvla_jax.world import dataset
   return dataset.generate(tiny_world_cfg, "test", 0, 16)
+
+
+@pytest.fixture(scope="module")
+def compilation_cache(tmp_path_factory):
+  """JAX's persistent compilation cache in a temporary directory, for one test module.
+
+  Modules that compile the same train step or decode loop several times (a run, then its resumption)
+  use it so that the later compilations of an identical program are read back instead of rebuilt.
+  """
+  import jax
+  from jax.experimental.compilation_cache import compilation_cache as cc
+
+  old = {k: getattr(jax.config, k) for k in ("jax_persistent_cache_min_compile_time_secs",
+                                             "jax_persistent_cache_min_entry_size_bytes")}
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+  cc.reset_cache()
+  cc.set_cache_dir(str(tmp_path_factory.mktemp("jax_cache")))
+  yield
+  cc.reset_cache()
+  jax.config.update("jax_compilation_cache_dir", None)
+  for k, v in old.items():
+    jax.config.update(k, v)

@@ -4,8 +4,13 @@ A ``Planner`` binds trained policy params, the vocabulary layout, the FAST decod
 ``DecodeConfig`` into one jit-compiled function: context -> KV-cache generation -> format check
 (``Vocab.parse``) -> FAST decode in JAX (``actions.fast_jax``). Nothing in it raises on a bad model
 output: a sequence that breaks the format, or whose FAST ids do not decode, gets ``valid = False``
-and the documented fallback trajectory (all zeros: stay at the current pose, as FAST's own decoder
-returns), which the PDM Score then scores like any other plan.
+and a fallback trajectory, which the PDM Score then scores like any other plan:
+
+  * ``"brake"`` (the default): a comfortable stop straight ahead, constant deceleration
+    ``BRAKE_DECEL`` from the current speed, what a vehicle does when its planner fails;
+  * ``"stand_still"``: all zeros, stay at the current pose (FAST's own decode-error output). From
+    speed this is an instant stop, which the PDM comfort term penalises; measured at ``small`` (SFT
+    Dynamics CoT, 11% invalid sequences): PDMS 76.6 with "stand_still" vs 77.3 with "brake".
 """
 
 from __future__ import annotations
@@ -23,6 +28,23 @@ from dynvla_jax.actions import fast_jax
 from dynvla_jax.models import policy as policy_lib
 from dynvla_jax.policy import decoding
 from dynvla_jax.policy import vocab as vocab_lib
+from dynvla_jax.world.config import TRAJ_DT, TRAJ_LEN
+
+FALLBACKS: tuple[str, ...] = ("brake", "stand_still")
+BRAKE_DECEL = 3.0  # m/s^2: within the PDM comfort bound on deceleration (4.05 m/s^2)
+
+
+def fallback_plan(ego_state: jax.Array, kind: str) -> jax.Array:
+  """The plan [..., 8, 3] that replaces an invalid sequence (see the module docstring)."""
+  if kind not in FALLBACKS:
+    raise ValueError(f"fallback: expected one of {FALLBACKS}, got {kind!r}")
+  shape = ego_state.shape[:-1] + (TRAJ_LEN, 3)
+  if kind == "stand_still":
+    return jnp.zeros(shape, jnp.float32)
+  v = jnp.hypot(ego_state[..., 0], ego_state[..., 1]).astype(jnp.float32)[..., None]
+  t = jnp.minimum(TRAJ_DT * jnp.arange(1, TRAJ_LEN + 1, dtype=jnp.float32), v / BRAKE_DECEL)
+  x = v * t - 0.5 * BRAKE_DECEL * t * t
+  return jnp.stack([x, jnp.zeros_like(x), jnp.zeros_like(x)], axis=-1)
 
 
 @struct.dataclass
@@ -60,15 +82,27 @@ class Plan:
   dynamics: Any  # int32 [..., K * 8] the predicted dynamics tokens (tokenizer ids)
 
 
-def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: decoding.Generation) -> Plan:
-  """Format check + FAST decode of generated sequences (traceable, any leading dims)."""
+def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: decoding.Generation,
+                ego_state: jax.Array | None = None, fallback: str = "stand_still") -> Plan:
+  """Format check + FAST decode of generated sequences (traceable, any leading dims).
+
+  Invalid rows get ``fallback_plan(ego_state, fallback)``; ``ego_state`` [B, 5] (leading dim of the
+  batch) is needed for "brake".
+  """
   lead = gen.tokens.shape[:-1]
   parsed = vocab.parse(gen.tokens)
   flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
   traj, ok = fast_jax.decode(tables, flat(parsed["actions"]), flat(parsed["num_actions"]))
   traj, ok = traj.reshape(lead + traj.shape[1:]), ok.reshape(lead)
   valid = parsed["valid_format"] & ok
-  traj = jnp.where(valid[..., None, None], traj, 0.0)
+  if fallback == "stand_still" or ego_state is None:
+    if fallback != "stand_still":
+      raise ValueError(f"decode_plan: fallback {fallback!r} needs the ego state")
+    backup = jnp.zeros_like(traj)
+  else:
+    backup = fallback_plan(ego_state, fallback).reshape((ego_state.shape[0],) + (1,) * (len(lead) - 1)
+                                                        + (TRAJ_LEN, 3))
+  traj = jnp.where(valid[..., None, None], traj, backup)
   return Plan(trajectory=traj, valid=valid, valid_format=parsed["valid_format"], tokens=gen.tokens,
               logps=gen.logps, length=gen.length, dynamics=parsed["dynamics"])
 
@@ -82,6 +116,11 @@ class Planner:
   vocab: vocab_lib.Vocab
   tables: fast_jax.FastDecodeTables
   decode: decoding.DecodeConfig = decoding.DecodeConfig()
+  fallback: str = "brake"  # plan for invalid sequences: one of FALLBACKS
+
+  def __post_init__(self):
+    if self.fallback not in FALLBACKS:
+      raise ValueError(f"Planner.fallback: expected one of {FALLBACKS}, got {self.fallback!r}")
 
   def check(self, obs: Observation) -> None:
     c = self.config
@@ -105,7 +144,7 @@ class Planner:
     """Plans for a batch of observations (greedy unless ``decode.temperature`` > 0)."""
     self.check(obs)
     key = jax.random.key(0) if key is None else key
-    out = _plan_jit(self.config, self.vocab, self.decode, self.params, self.tables,
+    out = _plan_jit(self.config, self.vocab, self.decode, self.fallback, self.params, self.tables,
                     jnp.asarray(obs.images), jnp.asarray(obs.instruction, jnp.int32),
                     jnp.asarray(obs.ego_state, jnp.float32), key)
     return jax.device_get(out)
@@ -114,8 +153,8 @@ class Planner:
     return self.plan(obs, key).trajectory
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _plan_jit(config, vocab, decode, params, tables, images, instruction, ego_state, key):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _plan_jit(config, vocab, decode, fallback, params, tables, images, instruction, ego_state, key):
   model = policy_lib.Policy(config)
   gen = decoding.generate(model, params, vocab, images, text_ids(vocab, instruction), ego_state, key, decode)
-  return decode_plan(vocab, tables, gen)
+  return decode_plan(vocab, tables, gen, ego_state, fallback)

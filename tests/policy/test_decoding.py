@@ -114,3 +114,26 @@ def test_planner_checks_inputs_and_compiles_once(setup, fast_tok):
   with pytest.raises(ValueError, match="instruction: expected word ids"):
     p.plan(planner_lib.Observation(images=obs.images, instruction=obs.instruction + 100,
                                    ego_state=obs.ego_state))
+
+
+def test_fallback_plans():
+  ego = jnp.asarray([[12.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0], [3.0, 4.0, 0.0, 0.0, 0.1]])
+  brake = np.asarray(planner_lib.fallback_plan(ego, "brake"))
+  x = brake[..., 0]
+  assert np.all(np.diff(x, axis=1) >= 0) and np.all(brake[..., 1:] == 0)
+  np.testing.assert_allclose(x[0, -1], 12.0 ** 2 / (2 * planner_lib.BRAKE_DECEL), rtol=1e-6)  # stopped by 4 s
+  np.testing.assert_allclose(x[0, 0], 12.0 * 0.5 - 0.5 * planner_lib.BRAKE_DECEL * 0.25, rtol=1e-6)
+  assert np.all(x[1] == 0) and x[2, -1] == pytest.approx(25.0 / (2 * planner_lib.BRAKE_DECEL))
+  assert np.all(np.asarray(planner_lib.fallback_plan(ego, "stand_still")) == 0)
+  with pytest.raises(ValueError, match="fallback"):
+    planner_lib.fallback_plan(ego, "swerve")
+
+
+def test_invalid_sequences_get_the_fallback_plan(setup, fast_tok):
+  vocab, cfg, params, obs, txt = setup
+  gen = decoding.Generation(tokens=jnp.full((B, vocab.max_len), vocab_lib.PAD, jnp.int32),
+                            logps=jnp.zeros((B, vocab.max_len)), length=jnp.full(B, vocab.max_len))
+  ego = jnp.asarray(obs.ego_state)
+  plan = planner_lib.decode_plan(vocab, fast_jax.tables(fast_tok), gen, ego, "brake")
+  assert not bool(jnp.any(plan.valid))
+  np.testing.assert_allclose(np.asarray(plan.trajectory), np.asarray(planner_lib.fallback_plan(ego, "brake")))

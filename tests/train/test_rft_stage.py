@@ -21,6 +21,8 @@ SFT = {"num_train": "32", "num_test": "8", "log_every": "2", "ckpt_every": "2", 
 RFT = {"num_train": "16", "num_test": "8", "log_every": "1", "ckpt_every": "2", "progress": "false",
        "eval.batch_size": "8", "group": "3"}
 
+pytestmark = pytest.mark.usefixtures("compilation_cache")
+
 
 def test_group_advantages():
   r = jnp.asarray([[1.0, 2.0, 3.0], [0.5, 0.5, 0.5]])

@@ -33,6 +33,8 @@ def tok_dir(tmp_path_factory):
 def ds(tiny_world_cfg):
   return dataset.WorldDataset(tiny_world_cfg)
 
+pytestmark = pytest.mark.usefixtures("compilation_cache")
+
 
 def _cfg(steps, **kw):
   return sft.get_config("tiny", **{**SFT, "loop.steps": str(steps), **kw})

@@ -1,17 +1,15 @@
 """Stage 1 end to end on tiny synthetic data: train, resume, summary, figures, loader; exact resume.
 
 These tests compile the tokenizer's train step several times with identical programs, so the module
-turns on JAX's persistent compilation cache (in a temporary directory, for this module only): the
-second and later compilations of an identical program are read back instead of rebuilt.
+uses JAX's persistent compilation cache (the ``compilation_cache`` fixture of conftest.py): the second
+and later compilations of an identical program are read back instead of rebuilt.
 """
 
 import json
 import os
 
-import jax
 import numpy as np
 import pytest
-from jax.experimental.compilation_cache import compilation_cache
 from PIL import Image
 
 from dynvla_jax.stages import tokenizer as stage
@@ -24,19 +22,7 @@ SMALLEST = {"hidden": "32", "mlp_dim": "64", "action_hidden": "16", "data.source
             "log_every": "1", "ckpt_every": "2", "progress": "false", "decay_steps": "4"}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def compilation_cache_dir(tmp_path_factory):
-  old = {k: getattr(jax.config, k) for k in ("jax_persistent_cache_min_compile_time_secs",
-                                             "jax_persistent_cache_min_entry_size_bytes")}
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-  jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-  compilation_cache.reset_cache()
-  compilation_cache.set_cache_dir(str(tmp_path_factory.mktemp("jax_cache")))
-  yield
-  compilation_cache.reset_cache()
-  jax.config.update("jax_compilation_cache_dir", None)
-  for k, v in old.items():
-    jax.config.update(k, v)
+pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 
 def _config(steps, **kw):
