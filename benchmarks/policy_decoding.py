@@ -9,7 +9,8 @@ For each horizon K (default 0 and 2) it times, after compilation:
   * the same batch-1 decode without a KV cache (the whole sequence re-run for every token), and the
     speed-up of the cache.
 Given trained SFT workdirs (``--workdirs``, one per K, e.g. the ``--cot none`` and ``--cot dynamics``
-runs) the policies are the trained ones, so sequence lengths are the real ones; without them the
+runs) the policies are the trained ones, fed the world's test contexts, so sequence lengths are the
+real ones; without them the
 model is a freshly initialised one of the preset's size with constrained decoding (its action segment
 then runs until the FAST symbols are used up, so lengths are those of a random policy; reported).
 Prints one JSON object (also written to ``--out``). A benchmark, not a test.
@@ -69,8 +70,16 @@ def _time(fn, reps: int) -> list[float]:
   return out
 
 
-def bench(p: planner_lib.Planner, reps: int, batch: int) -> dict[str, float]:
-  obs = _observations(p, max(reps, batch))
+def _test_observations(preset: str, n: int, world_cache_dir: str) -> planner_lib.Observation:
+  """The first n contexts of the world's test split (what a trained policy is evaluated on)."""
+  from dynvla_jax.world import dataset
+  w = sft.get_config(preset).world_config()
+  return planner_lib.Observation.from_sample(dataset.WorldDataset(w, world_cache_dir or None).batch("test", 0, n))
+
+
+def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observation | None = None
+          ) -> dict[str, float]:
+  obs = obs if obs is not None else _observations(p, max(reps, batch))
   lat = _time(lambda i: p.plan(_take(obs, [i])).trajectory, reps)
   big = _take(obs, np.arange(batch))
   thr = _time(lambda i: p.plan(big).trajectory, max(3, reps // 4))
@@ -104,13 +113,15 @@ def main(argv=None) -> int:
   ap.add_argument("--workdirs", nargs="*", default=[], help="trained SFT workdirs instead of random init")
   ap.add_argument("--reps", type=int, default=20)
   ap.add_argument("--batch", type=int, default=64)
+  ap.add_argument("--world-cache-dir", default="", help="world shard cache (test contexts for --workdirs)")
   ap.add_argument("--out", default="", help="also write the JSON here")
   args = ap.parse_args(argv)
   runs = {}
   if args.workdirs:
+    obs = _test_observations(args.preset, max(args.reps, args.batch), args.world_cache_dir)
     for wd in args.workdirs:
-      p, assets = sft.load(wd)
-      runs[f"K={p.vocab.horizon} ({wd})"] = bench(p, args.reps, args.batch)
+      p, _ = sft.load(wd)
+      runs[f"K={p.vocab.horizon} ({wd})"] = bench(p, args.reps, args.batch, obs)
   else:
     for k in (int(x) for x in args.horizons.split(",")):
       runs[f"K={k}"] = bench(random_planner(args.preset, k), args.reps, args.batch)

@@ -7,8 +7,10 @@ temperature, top-k and top-p; optional constrained decoding masks every id the f
 at that position (``Vocab.allowed_next``, including the exact FAST symbol count, so a constrained
 sequence always decodes).
 
-``generate_group`` draws G samples per context for GRPO: the prefill runs once per context and the
-decode loop is ``jax.vmap``-ed over G keys with the prefix cache shared (broadcast) across the group.
+``generate_group`` draws G samples per context for GRPO: the prefill runs once per context, its cache
+is shared by the group, and the token choice is ``jax.vmap``-ed over the G keys inside one decode loop
+(vmapping the whole loop instead would batch its counter, turning every in-place cache update into a
+scatter: measured 1.1x over a Python loop over G, against 4x+ this way).
 ``generate_recompute`` is the reference without a cache (the whole sequence re-run for every token):
 the KV-cache decoder must equal it token for token under greedy decoding (tested), and the benchmark
 measures the speed-up.
@@ -94,10 +96,25 @@ def _select(logits, position, remaining, done, key, vocab, config):
 
 
 def decode_from_cache(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, logits: jax.Array,
-                      cache: policy_lib.Cache, key: jax.Array, config: DecodeConfig) -> Generation:
-  """The decode loop from prefill outputs (logits [B, V] for y_0, cache): traceable, vmappable over key."""
-  b = logits.shape[0]
+                      cache: policy_lib.Cache, key: jax.Array, config: DecodeConfig,
+                      group: int | None = None) -> Generation:
+  """The decode loop from prefill outputs (logits [N, V] for y_0 and the cache): traceable.
+
+  ``group=None``: N = B rows drawn with ``key``. ``group=G``: N = G * B rows, group-member-major, and
+  ``key`` holds G keys; member g's rows are drawn with keys[g] exactly as ``generate`` draws them
+  with that key alone (the token choice is vmapped over the group), while the loop counter and the
+  cache index stay scalars for every row, so the cache is updated in place.
+  """
+  n = logits.shape[0]
   length = vocab.max_len
+
+  def select(logits, i, remaining, done):
+    if group is None:
+      return _select(logits, i, remaining, done, jax.random.fold_in(key, i), vocab, config)
+    split = lambda x: x.reshape((group, n // group) + x.shape[1:])  # noqa: E731
+    out = jax.vmap(lambda lg, r, d, k: _select(lg, i, r, d, jax.random.fold_in(k, i), vocab, config))(
+        split(logits), split(remaining), split(done), key)
+    return tuple(x.reshape((n,) + x.shape[2:]) for x in out)
 
   def cond(carry):
     i, _, _, _, _, done, _ = carry
@@ -105,16 +122,15 @@ def decode_from_cache(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vo
 
   def body(carry):
     i, logits, cache, tokens, logps, done, remaining = carry
-    token, logp, remaining, done = _select(logits, i, remaining, done, jax.random.fold_in(key, i), vocab,
-                                           config)
+    token, logp, remaining, done = select(logits, i, remaining, done)
     tokens = jax.lax.dynamic_update_slice(tokens, token[:, None], (0, i))
     logps = jax.lax.dynamic_update_slice(logps, logp[:, None], (0, i))
     logits, cache = model.apply({"params": params}, token, i, cache, method=policy_lib.Policy.step)
     return i + 1, logits, cache, tokens, logps, done, remaining
 
-  carry = (jnp.zeros((), jnp.int32), logits, cache, jnp.full((b, length), vocab_lib.PAD, jnp.int32),
-           jnp.zeros((b, length), jnp.float32), jnp.zeros(b, bool),
-           jnp.full(b, vocab.num_symbols, jnp.int32))
+  carry = (jnp.zeros((), jnp.int32), logits, cache, jnp.full((n, length), vocab_lib.PAD, jnp.int32),
+           jnp.zeros((n, length), jnp.float32), jnp.zeros(n, bool),
+           jnp.full(n, vocab.num_symbols, jnp.int32))
   _, _, _, tokens, logps, _, _ = jax.lax.while_loop(cond, body, carry)
   return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens))
 
@@ -136,10 +152,18 @@ def generate(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, imag
 def generate_group(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, images: jax.Array,
                    text: jax.Array, ego_state: jax.Array, keys: jax.Array, config: DecodeConfig
                    ) -> Generation:
-  """G samples per context (keys [G]): one prefill, the loop vmapped over G -> ``Generation`` [B, G, L]."""
+  """G samples per context (keys [G]) -> ``Generation`` [B, G, L], equal to G ``generate`` calls.
+
+  The prefill runs once per context; its cache is shared by the G members (tiled along the batch),
+  and the token choice is vmapped over the G keys inside one decode loop.
+  """
+  g = keys.shape[0]
   logits, cache = model.apply({"params": params}, images, text, ego_state, method=policy_lib.Policy.prefill)
-  group = jax.vmap(lambda k: decode_from_cache(model, params, vocab, logits, cache, k, config))(keys)
-  return jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), group)  # [G, B, ...] -> [B, G, ...]
+  tile = lambda x: jnp.concatenate([x] * g, axis=0)  # noqa: E731  [B, ...] -> [G B, ...], member-major
+  out = decode_from_cache(model, params, vocab, tile(logits), jax.tree.map(tile, cache), keys, config,
+                          group=g)
+  b = images.shape[0]
+  return jax.tree.map(lambda x: jnp.moveaxis(x.reshape((g, b) + x.shape[1:]), 0, 1), out)  # [B, G, ...]
 
 
 def generate_recompute(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, images: jax.Array,

@@ -426,6 +426,10 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
   rows = metrics_lib.read(os.path.join(workdir, metrics_lib.METRICS_FILE))
   rates = [r["steps_per_sec"] for r in rows if isinstance(r.get("steps_per_sec"), (int, float))
            and np.isfinite(r["steps_per_sec"])]
+  last = rows[-1] if rows else {}
+  summary["rollouts"] = {k: last[k] for k in (  # the last logged interval of training
+      "reward/mean", "reward/pdms", "reward/format", "reward/valid", "reward/non_finite", "grpo/kl",
+      "grpo/clip_fraction", "grpo/entropy", "groups/zero_advantage") if k in last}
   summary["training"] = {
       "steps": config.loop.steps, "resumed_from": result.start_step, "num_traces": result.num_traces,
       "first_step_seconds": result.first_step_seconds,

@@ -126,6 +126,7 @@ def test_stage_trains_evaluates_resumes_and_checks_its_input(tmp_path, sft_dir, 
   s1 = rft.main(cfg, wd, ds=ds)
   assert s1["training"]["num_traces"] == 1 and s1["method"] == "rft_none"
   assert s1["count"] == 8 and "sft" in s1 and np.isfinite(s1["overall"]["pdms"])
+  assert {"reward/format", "grpo/kl"} <= set(s1["rollouts"]) and s1["rollouts"]["grpo/kl"] >= 0
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   for k in ("reward/mean", "reward/pdms", "reward/format", "grpo/kl", "grpo/clip_fraction",
             "groups/zero_advantage", "grpo/entropy", "reward/non_finite"):
