@@ -6,11 +6,14 @@ A ``Planner`` binds trained policy params, the vocabulary layout, the FAST decod
 output: a sequence that breaks the format, or whose FAST ids do not decode, gets ``valid = False``
 and a fallback trajectory, which the PDM Score then scores like any other plan:
 
-  * ``"brake"`` (the default): a comfortable stop straight ahead, constant deceleration
-    ``BRAKE_DECEL`` from the current speed, what a vehicle does when its planner fails;
-  * ``"stand_still"``: all zeros, stay at the current pose (FAST's own decode-error output). From
-    speed this is an instant stop, which the PDM comfort term penalises; measured at ``small`` (SFT
-    Dynamics CoT, 11% invalid sequences): PDMS 76.6 with "stand_still" vs 77.3 with "brake".
+  * ``"stand_still"`` (the default): all zeros, stay at the current pose, which is what FAST's own
+    decoder returns on a decode error. From speed this is an instant stop, which the PDM comfort term
+    penalises, so an invalid sequence costs the planner.
+  * ``"brake"``: a comfortable stop straight ahead, constant deceleration ``BRAKE_DECEL`` from the
+    current speed, what a vehicle does when its planner fails. Beware when comparing planners: on
+    the world's `small` test split this plan *alone* scores PDMS 78.9 (NC 97.8, EP 57.1; stand
+    still: 58.8), more than the learned planners, so it turns invalid sequences into good scores
+    (SFT Dynamics CoT, 11% invalid: 77.3 with "brake" vs 76.6 with "stand_still").
 """
 
 from __future__ import annotations
@@ -116,7 +119,7 @@ class Planner:
   vocab: vocab_lib.Vocab
   tables: fast_jax.FastDecodeTables
   decode: decoding.DecodeConfig = decoding.DecodeConfig()
-  fallback: str = "brake"  # plan for invalid sequences: one of FALLBACKS
+  fallback: str = "stand_still"  # plan for invalid sequences: one of FALLBACKS
 
   def __post_init__(self):
     if self.fallback not in FALLBACKS:

@@ -99,7 +99,7 @@ class SFTEvalConfig:
   # gets the fallback plan. The other setting is always scored too ("constrained" / "unconstrained").
   constrained: bool = False
   latency_samples: int = 8  # batch-1 plans timed for the latency figure
-  fallback: str = "brake"  # plan for an invalid sequence (policy.planner.FALLBACKS)
+  fallback: str = "stand_still"  # plan for an invalid sequence (policy.planner.FALLBACKS; see there)
 
   def __post_init__(self):
     if self.fallback not in planner_lib.FALLBACKS:
@@ -432,7 +432,7 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
 
 # Loading a trained policy ---------------------------------------------------------------------------
 def load(workdir: str, step: int | None = None, decode: decoding.DecodeConfig | None = None,
-         fallback: str = "brake") -> tuple[planner_lib.Planner, dict[str, Any]]:
+         fallback: str = "stand_still") -> tuple[planner_lib.Planner, dict[str, Any]]:
   """A trained SFT policy as a ``Planner`` and its checkpoint assets (latest checkpoint by default).
 
   Raises ValueError when ``workdir`` holds no SFT checkpoint (e.g. a tokenizer run).
