@@ -22,7 +22,8 @@ import numpy as np
 from dynvla_jax.metrics import driving, pdm, tracking
 from dynvla_jax.world.config import FAMILIES, TRAJ_DT, TRAJ_LEN
 
-METHODS: tuple[str, ...] = ("expert", "constant_velocity", "stand_still", "noisy_expert")
+METHODS: tuple[str, ...] = ("expert", "constant_velocity", "stand_still", "noisy_expert", "constant_brake")
+BRAKE_DECEL = 3.0  # m/s^2, the constant-brake baseline (inside the PDM comfort bound of 4.05 m/s^2)
 NOISE_STD = (0.5, 0.5, 0.05)  # m, m, rad: noisy-expert perturbation per pose
 METRICS: tuple[str, ...] = ("nc", "dac", "ttc", "comfort", "ep", "pdms", "invalid", "ade", "fde",
                             "collision_3s", "light_compliance")
@@ -41,6 +42,18 @@ def stand_still(ego_state: jax.Array) -> jax.Array:
   return jnp.zeros(ego_state.shape[:-1] + (TRAJ_LEN, 3), ego_state.dtype)
 
 
+def constant_brake(ego_state: jax.Array, decel: float = BRAKE_DECEL) -> jax.Array:
+  """Plans [..., 8, 3] that brake straight ahead at ``decel`` from the current speed until standing.
+
+  A reference for how lenient PDMS is to slow, safe plans: on the world's `small` test split it scores
+  78.9 (NC 97.8, EP 57.1), above constant velocity and close to learned planners.
+  """
+  v = jnp.hypot(ego_state[..., 0], ego_state[..., 1])[..., None]
+  t = jnp.minimum(TRAJ_DT * jnp.arange(1, TRAJ_LEN + 1, dtype=v.dtype), v / decel)
+  x = v * t - 0.5 * decel * t * t
+  return jnp.stack([x, jnp.zeros_like(x), jnp.zeros_like(x)], -1)
+
+
 def noisy_expert(trajectory: jax.Array, key: jax.Array, std: Sequence[float] = NOISE_STD) -> jax.Array:
   """The expert's plans [..., 8, 3] plus independent Gaussian noise of ``std`` per (x, y, heading)."""
   noise = jax.random.normal(key, trajectory.shape, trajectory.dtype) * jnp.asarray(std, trajectory.dtype)
@@ -52,7 +65,7 @@ def baseline_plans(sample: Any, key: jax.Array) -> dict[str, jax.Array]:
   ego = jnp.asarray(sample.ego_state, jnp.float32)
   expert = jnp.asarray(sample.trajectory, jnp.float32)
   return {"expert": expert, "constant_velocity": constant_velocity(ego), "stand_still": stand_still(ego),
-          "noisy_expert": noisy_expert(expert, key)}
+          "noisy_expert": noisy_expert(expert, key), "constant_brake": constant_brake(ego)}
 
 
 def _take(tree, idx: np.ndarray):

@@ -18,7 +18,7 @@ from dynvla_jax.world import config as wconfig
 from dynvla_jax.world import dataset
 
 ROW_NAMES = {"expert": "Human (expert)", "constant_velocity": "Constant velocity", "stand_still": "Stand still",
-             "noisy_expert": "Noisy expert"}
+             "noisy_expert": "Noisy expert", "constant_brake": "Constant brake (3 m/s^2)"}
 
 
 def main(cfg: wconfig.WorldConfig, workdir: str, num_samples: int | None = None, cache_dir: str | None = None,

@@ -28,26 +28,23 @@ import numpy as np
 from flax import struct
 
 from dynvla_jax.actions import fast_jax
+from dynvla_jax.metrics import baselines
 from dynvla_jax.models import policy as policy_lib
 from dynvla_jax.policy import decoding
 from dynvla_jax.policy import vocab as vocab_lib
-from dynvla_jax.world.config import TRAJ_DT, TRAJ_LEN
+from dynvla_jax.world.config import TRAJ_LEN
 
 FALLBACKS: tuple[str, ...] = ("brake", "stand_still")
-BRAKE_DECEL = 3.0  # m/s^2: within the PDM comfort bound on deceleration (4.05 m/s^2)
+BRAKE_DECEL = baselines.BRAKE_DECEL  # m/s^2: within the PDM comfort bound on deceleration (4.05 m/s^2)
 
 
 def fallback_plan(ego_state: jax.Array, kind: str) -> jax.Array:
   """The plan [..., 8, 3] that replaces an invalid sequence (see the module docstring)."""
   if kind not in FALLBACKS:
     raise ValueError(f"fallback: expected one of {FALLBACKS}, got {kind!r}")
-  shape = ego_state.shape[:-1] + (TRAJ_LEN, 3)
   if kind == "stand_still":
-    return jnp.zeros(shape, jnp.float32)
-  v = jnp.hypot(ego_state[..., 0], ego_state[..., 1]).astype(jnp.float32)[..., None]
-  t = jnp.minimum(TRAJ_DT * jnp.arange(1, TRAJ_LEN + 1, dtype=jnp.float32), v / BRAKE_DECEL)
-  x = v * t - 0.5 * BRAKE_DECEL * t * t
-  return jnp.stack([x, jnp.zeros_like(x), jnp.zeros_like(x)], axis=-1)
+    return jnp.zeros(ego_state.shape[:-1] + (TRAJ_LEN, 3), jnp.float32)
+  return baselines.constant_brake(jnp.asarray(ego_state, jnp.float32), BRAKE_DECEL)
 
 
 @struct.dataclass

@@ -71,6 +71,9 @@ def test_baselines():
   np.testing.assert_allclose(cv[0, :, 0], 10.0 * 0.5 * np.arange(1, 9), rtol=1e-6)
   assert np.all(cv[1] == 0.0) and np.all(cv[0, :, 1:] == 0.0)
   assert np.all(np.asarray(baselines.stand_still(ego)) == 0.0)
+  brake = np.asarray(baselines.constant_brake(ego))
+  np.testing.assert_allclose(brake[0, :, 0], [4.625, 8.5, 11.625, 14.0, 15.625, 16.5, 100 / 6, 100 / 6], rtol=1e-5)
+  assert np.all(brake[1] == 0.0) and np.all(brake[0, :, 1:] == 0.0)
   expert = np.stack([scenes.plan(10.0)] * 2)
   noisy = np.asarray(baselines.noisy_expert(expert, jax.random.key(0)))
   assert noisy.shape == expert.shape and 0.2 < np.std(noisy - expert) < 0.6
