@@ -1,0 +1,184 @@
+"""``WORKDIR/report.md``: the paper's tables for one pipeline run, with PNG figures beside it.
+
+Sections: the main comparison (NC, DAC, TTC, C, EP, PDMS for every trained row and the baselines, then
+ADE, 3 s collisions, validity and batch-1 latency), the training-stage ablation (SFT without / with
+Dynamics CoT, each without / with RFT) with a plain statement of whether the paper's order holds in
+this run, PDMS per scenario family (table and bar chart), the Dynamics Tokenizer (reconstruction and
+transfer grids, active codes over training), planning examples with and without the CoT, and the
+commit, config and wall time of every stage. ``WORKDIR/summary.json`` holds every row's metrics.
+
+Nothing here is edited by hand: every number is read from the stage summaries of the run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from typing import Any, Mapping, Sequence
+
+from dynvla_jax.metrics import table
+
+FIGURES = "figures"
+TRAINING_STAGE_ROWS: tuple[tuple[str, bool, bool], ...] = (  # (method, Dynamics CoT, RFT)
+    ("sft_none", False, False), ("sft_dynamics", True, False), ("rft_none", False, True),
+    ("rft_dynamics", True, True))
+TRAINED: tuple[str, ...] = ("ego_mlp", "sft_none", "sft_dynamics", "rft_none", "rft_dynamics")
+
+
+def _load(path: str) -> dict[str, Any] | None:
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    return json.load(f)
+
+
+def training_stage_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
+  """The paper's training-stage ablation: one line per (CoT, RFT) combination."""
+  lines = ["| SFT | Dynamics CoT | RFT | " + " | ".join(c for _, c in table.COLUMNS) + " |",
+           "|:---:|:---:|:---:|" + "|".join("------" for _ in table.COLUMNS) + "|"]
+  for method, cot, rft in TRAINING_STAGE_ROWS:
+    if method not in rows:
+      continue
+    o = rows[method]["overall"]
+    mark = lambda b: "yes" if b else "-"  # noqa: E731
+    lines.append(f"| yes | {mark(cot)} | {mark(rft)} | " + " | ".join(f"{100 * o[k]:.1f}" for k, _ in table.COLUMNS)
+                 + " |")
+  return "\n".join(lines)
+
+
+def order_findings(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
+  """Sentences saying, with the measured numbers, whether each of the paper's orderings holds."""
+  p = {m: 100 * r["overall"]["pdms"] for m, r in rows.items()}
+  out = []
+
+  def cmp(better: str, worse: str, what: str) -> None:
+    if better in p and worse in p:
+      holds = p[better] > p[worse]
+      out.append(f"- {what}: {p[better]:.1f} vs {p[worse]:.1f} PDMS "
+                 f"({'holds' if holds else 'does NOT hold in this run'}; the paper: it helps).")
+
+  cmp("sft_dynamics", "sft_none", "Dynamics CoT helps SFT")
+  cmp("rft_dynamics", "rft_none", "Dynamics CoT helps after RFT")
+  cmp("rft_none", "sft_none", "RFT helps without CoT")
+  cmp("rft_dynamics", "sft_dynamics", "RFT helps with Dynamics CoT")
+  trained = {m: p[m] for m in TRAINED if m in p}
+  if "rft_dynamics" in trained:
+    best = max(trained, key=trained.get)
+    if best == "rft_dynamics":
+      out.append(f"- Dynamics CoT + RFT has the highest PDMS of the trained rows ({trained[best]:.1f}).")
+    else:
+      out.append(f"- Dynamics CoT + RFT ({trained['rft_dynamics']:.1f}) is NOT the best trained row in this "
+                 f"run: {best} scores {trained[best]:.1f}.")
+  return out
+
+
+def _copy_figure(src: str, dst_dir: str, name: str) -> str | None:
+  if not os.path.exists(src):
+    return None
+  os.makedirs(dst_dir, exist_ok=True)
+  shutil.copyfile(src, os.path.join(dst_dir, name))
+  return f"{FIGURES}/{name}"
+
+
+def _fmt_seconds(s: float | None) -> str:
+  if not isinstance(s, (int, float)):
+    return "-"
+  s = int(round(s))
+  return f"{s // 60}:{s % 60:02d}"
+
+
+def write(workdir: str, state: Mapping[str, Any]) -> str:
+  """Write ``workdir/report.md`` and ``workdir/summary.json`` from the finished stages; returns the path."""
+  from dynvla_jax.stages import evaluate
+
+  ev = _load(os.path.join(workdir, "evaluation", "summary.json"))
+  if ev is None:
+    raise ValueError(f"{workdir}: no evaluation/summary.json; run the evaluation stage first")
+  rows: Sequence[Mapping[str, Any]] = ev["rows"]
+  by_method = {r["method"]: r for r in rows}
+  fig_dir = os.path.join(workdir, FIGURES)
+  figs = {
+      "reconstruction": _copy_figure(os.path.join(workdir, "tokenizer", FIGURES, "reconstruction.png"), fig_dir,
+                                     "reconstruction.png"),
+      "transfer": _copy_figure(os.path.join(workdir, "tokenizer", FIGURES, "transfer.png"), fig_dir, "transfer.png"),
+      "codes": _copy_figure(os.path.join(workdir, "tokenizer", FIGURES, "codes.png"), fig_dir, "codes.png"),
+      "planning": _copy_figure(os.path.join(workdir, "evaluation", FIGURES, "planning.png"), fig_dir,
+                               "planning.png"),
+      "families": _copy_figure(os.path.join(workdir, "evaluation", FIGURES, "families.png"), fig_dir,
+                               "families.png"),
+      "world": _copy_figure(os.path.join(workdir, "world", "contact_sheet.png"), fig_dir, "world.png"),
+  }
+  tok = _load(os.path.join(workdir, "tokenizer", "summary.json")) or {}
+  n = rows[0].get("count")
+  preset = state.get("preset", "?")
+  lines = [f"# DynVLA on the built-in world: preset `{preset}`", "",
+           f"Commit `{state.get('commit', 'unknown')}`. Test split: {n} scenes of the synthetic navtest, "
+           "balanced over the scenario families. Every number below is measured by this run "
+           "(`python -m experiments.pipeline`); sub-scores are percentages.", "",
+           "## Main comparison", "", evaluate.main_table(rows), "",
+           "Latency: median wall time of one batch-1 plan on this machine (CPU unless stated).", "",
+           "## Training stages (the paper's ablation)", "", training_stage_table(by_method), "",
+           *order_findings(by_method), "",
+           "## PDMS per scenario family", "", evaluate.families_table(rows), ""]
+  if figs["families"]:
+    lines += [f"![PDMS per family]({figs['families']})", ""]
+  lines += ["## Planning with and without Dynamics CoT", ""]
+  if figs["planning"]:
+    lines += ["Per test scene: the current frame, the future frame and BEV the tokenizer decodes from the "
+              "policy's *predicted* first-step dynamics tokens, the true future, and the plans against the "
+              "expert's.", "", f"![planning examples]({figs['planning']})", ""]
+  lines += ["## Dynamics Tokenizer", ""]
+  if tok:
+    img, bev, codes = tok.get("image", {}), tok.get("bev", {}), tok.get("codes", {})
+    if img:
+      lines.append(f"- Decoded future vs. copying the current frame (val): PSNR {img['model']['psnr']:.2f} vs "
+                   f"{img['copy']['psnr']:.2f} dB ({img['psnr_gain_db']:+.2f} dB), SSIM {img['model']['ssim']:.3f} "
+                   f"vs {img['copy']['ssim']:.3f}.")
+    if bev:
+      lines.append(f"- BEV mIoU {bev['model']['miou']:.3f} vs {bev['copy']['miou']:.3f} for copying BEV_t.")
+    for name, c in codes.items():
+      lines.append(f"- Active codes, {name} codebook: {c['active']}/{c['size']} ({100 * c['active_fraction']:.0f}%, "
+                   f"perplexity {c['perplexity']:.1f}).")
+    lines.append("")
+  for key, caption in (("reconstruction", "reconstructions"), ("transfer", "dynamics transfer"),
+                       ("codes", "active codes over training")):
+    if figs[key]:
+      lines += [f"![{caption}]({figs[key]})", ""]
+  closed = _load(os.path.join(workdir, "closed_loop", "summary.json"))
+  if closed and closed.get("table"):
+    lines += ["## Closed loop (Bench2Drive-style)", "", closed["table"], ""]
+  lines += ["## Stages", "", "| stage | wall time | commit | config |", "|---|---:|---|---|"]
+  total = 0.0
+  for name, rec in state.get("stages", {}).items():
+    if rec.get("status") != "done":
+      continue
+    total += rec.get("seconds", 0.0)
+    cfg = os.path.join(name, "config.json")
+    cfg_cell = f"[{cfg}]({cfg})" if os.path.exists(os.path.join(workdir, cfg)) else "-"
+    lines.append(f"| {name} | {_fmt_seconds(rec.get('seconds'))} | `{str(rec.get('commit', ''))[:12]}` | "
+                 f"{cfg_cell} |")
+  lines += [f"| **total** | {_fmt_seconds(total)} | | |", ""]
+  if state.get("overrides"):
+    lines += ["Overrides: " + " ".join(f"`{o}`" for o in state["overrides"]), ""]
+  if figs["world"]:
+    lines += ["## The world (test split)", "", f"![contact sheet]({figs['world']})", ""]
+  path = os.path.join(workdir, "report.md")
+  with open(path, "w") as f:
+    f.write("\n".join(lines))
+  summary = {"preset": preset, "commit": state.get("commit"), "num_test": n,
+             "rows": {r["method"]: {"name": r["name"], "overall": r["overall"], "per_family": r["per_family"],
+                                    **{k: r[k] for k in ("validity", "format_validity", "latency_ms_batch1")
+                                       if k in r}} for r in rows},
+             "pdms": {r["method"]: r["overall"]["pdms"] for r in rows},
+             "findings": order_findings(by_method),
+             "tokenizer": {k: tok[k] for k in ("image", "bev", "codes") if k in tok},
+             "stage_seconds": {k: v.get("seconds") for k, v in state.get("stages", {}).items()},
+             "total_seconds": total, "figures": {k: v for k, v in figs.items() if v}}
+  if closed:
+    summary["closed_loop"] = {k: v for k, v in closed.items() if k != "table"}
+  tmp = os.path.join(workdir, "summary.json.tmp")
+  with open(tmp, "w") as f:
+    json.dump(summary, f, indent=2)
+  os.replace(tmp, os.path.join(workdir, "summary.json"))
+  return path

@@ -1,0 +1,38 @@
+"""The whole method on the built-in world, one command: what ``make run`` runs.
+
+    python -m experiments.pipeline --preset small --workdir runs/small
+    python -m experiments.pipeline --preset tiny --workdir /tmp/pipe
+    python -m experiments.pipeline --preset small --workdir runs/small sft.optim.peak_lr=2e-3
+    python -m experiments.pipeline --preset small --workdir runs/small --stages evaluation report
+
+Stages: world preview, tokenizer, FAST fit, dynamics-token caching, SFT (--cot none and dynamics), the
+ego-status MLP, RFT on both SFT runs, evaluation, report (WORKDIR/report.md, WORKDIR/summary.json).
+Rerunning skips finished stages and resumes an interrupted one. Overrides are stage.key=value
+(stages: world, tokenizer, sft, sft_none, sft_dynamics, ego_mlp, rft, rft_none, rft_dynamics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from dynvla_jax.stages import pipeline
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--preset", default="small", choices=pipeline.PRESETS)
+  ap.add_argument("--workdir", required=True)
+  ap.add_argument("--stages", nargs="+", default=None, choices=pipeline.STAGE_NAMES,
+                  help="run only these stages (default: all, in order)")
+  ap.add_argument("overrides", nargs="*", help="stage.key=value, e.g. tokenizer.loop.steps=400")
+  args = ap.parse_args(argv)
+  summary = pipeline.run(args.preset, args.workdir, overrides=args.overrides, stages=args.stages)
+  if summary.get("pdms"):
+    print(json.dumps({"pdms": summary["pdms"], "findings": summary.get("findings", [])}, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

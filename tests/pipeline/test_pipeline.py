@@ -1,0 +1,169 @@
+"""The pipeline runner (skip finished stages, resume a failed one, rerun on a changed config), its
+override parsing and time estimate, and the report's tables and findings on hand-made rows."""
+
+import json
+import os
+
+import pytest
+
+from dynvla_jax.stages import evaluate, pipeline, report
+
+
+def _fake_stages(calls, fail=(), knob=None):
+  """Three stages that record their calls; the second raises while its name is in ``fail``."""
+  knob = knob if knob is not None else {"a": 1}
+
+  def make(name):
+    def run(ctx):
+      calls.append(name)
+      if name in fail:
+        raise RuntimeError(f"{name} interrupted")
+      return {"ran": name}
+    return run
+
+  return (pipeline.Stage("a", "first", make("a"), lambda c: dict(knob)),
+          pipeline.Stage("b", "second", make("b"), lambda c: {"b": 0}),
+          pipeline.Stage("c", "depends on all", make("c"), None))
+
+
+def test_runner_skips_finished_resumes_failed_and_reruns_changed(tmp_path, monkeypatch):
+  calls, lines = [], []
+  wd = str(tmp_path / "run")
+  monkeypatch.setattr(pipeline, "STAGES", _fake_stages(calls, fail={"b"}))
+  with pytest.raises(RuntimeError, match="b interrupted"):
+    pipeline.run("tiny", wd, log=lines.append)
+  state = pipeline.read_state(wd)
+  assert state["stages"]["a"]["status"] == "done" and state["stages"]["b"]["status"] == "running"
+  assert calls == ["a", "b"]
+
+  calls.clear()
+  monkeypatch.setattr(pipeline, "STAGES", _fake_stages(calls))
+  pipeline.run("tiny", wd, log=lines.append)
+  assert calls == ["b", "c"]  # a is skipped; the interrupted b runs again, then c
+  assert any("a: done" in line and "skipped" in line for line in lines)
+
+  calls.clear()
+  pipeline.run("tiny", wd, log=lines.append)
+  assert calls == []  # everything finished
+
+  calls.clear()
+  monkeypatch.setattr(pipeline, "STAGES", _fake_stages(calls, knob={"a": 2}))
+  pipeline.run("tiny", wd, log=lines.append)
+  assert calls == ["a", "c"]  # a's config changed; c depends on everything before it
+  state = pipeline.read_state(wd)
+  assert all(state["stages"][s]["status"] == "done" for s in "abc")
+  assert state["stages"]["a"]["result"] == {"ran": "a"} and state["preset"] == "tiny"
+
+
+def test_runner_refuses_another_preset_and_bad_names(tmp_path, monkeypatch):
+  calls = []
+  monkeypatch.setattr(pipeline, "STAGES", _fake_stages(calls))
+  wd = str(tmp_path / "run")
+  pipeline.run("tiny", wd, log=lambda _: None)
+  with pytest.raises(ValueError, match="preset 'tiny' lives here"):
+    pipeline.run("small", wd, log=lambda _: None)
+  with pytest.raises(ValueError, match="--preset"):
+    pipeline.run("huge", wd, log=lambda _: None)
+  with pytest.raises(ValueError, match="unknown"):
+    pipeline.run("tiny", wd, stages=["nope"], log=lambda _: None)
+
+
+def test_a_corrupt_state_file_is_a_clear_error(tmp_path):
+  (tmp_path / pipeline.STATE_FILE).write_text("{not json")
+  with pytest.raises(ValueError, match="not valid JSON"):
+    pipeline.read_state(str(tmp_path))
+
+
+def test_override_parsing():
+  assert pipeline.parse_overrides(["sft.optim.peak_lr=2e-3", "rft_none.grpo.group=4", "sft.loop.steps=5"]) == {
+      "sft": {"optim.peak_lr": "2e-3", "loop.steps": "5"}, "rft_none": {"grpo.group": "4"}}
+  with pytest.raises(ValueError, match="unknown stage 'soft'"):
+    pipeline.parse_overrides(["soft.loop.steps=3"])
+  with pytest.raises(ValueError, match="stage.key=value"):
+    pipeline.parse_overrides(["steps=3"])
+
+
+def test_stage_overrides_reach_the_stage_configs(tmp_path):
+  ctx = pipeline.Context("tiny", str(tmp_path), pipeline.parse_overrides(
+      ["sft.loop.steps=7", "sft_dynamics.horizon=1", "rft.grpo.group=2", "tokenizer.loop.steps=3"]))
+  none, dyn = pipeline.sft_config(ctx, "none"), pipeline.sft_config(ctx, "dynamics")
+  assert none.loop.steps == dyn.loop.steps == 7 and dyn.horizon == 1 and none.cot == "none"
+  assert dyn.data.tokenizer_dir == os.path.join(str(tmp_path), "tokenizer")
+  assert dyn.data.fast_dir == none.data.fast_dir == os.path.join(str(tmp_path), "fast")
+  assert pipeline.rft_config(ctx, "dynamics").grpo.group == 2
+  assert pipeline.rft_config(ctx, "none").data.sft_dir == os.path.join(str(tmp_path), "sft_none")
+  assert pipeline.tokenizer_config(ctx).loop.steps == 3
+  assert pipeline.ego_mlp_config(ctx).data.num_test == none.data.num_test  # scored on the same scenes
+
+
+def test_time_estimate_scales_with_the_measured_speed():
+  table = pipeline.EXPECTED_SECONDS["small"]
+  assert pipeline.estimate_remaining("small", ["sft_none"], {}) == pytest.approx(table["sft_none"])
+  # The machine ran the tokenizer twice as slowly as expected: the rest is estimated twice as long.
+  got = pipeline.estimate_remaining("small", ["sft_none", "rft_none"], {"tokenizer": 2 * table["tokenizer"]})
+  assert got == pytest.approx(2 * (table["sft_none"] + table["rft_none"]))
+  assert pipeline.estimate_remaining("paper", ["sft_none"], {}) is None
+
+
+def _row(method, pdms, **extra):
+  metrics = {"nc": 0.9, "dac": 0.95, "ttc": 0.85, "comfort": 1.0, "ep": 0.7, "pdms": pdms, "ade": 1.5,
+             "collision_3s": 0.02}
+  return {"method": method, "name": evaluate.row_name(method), "overall": metrics, "count": 16,
+          "per_family": {"lane_follow": {"pdms": pdms}, "cut_in": {"pdms": pdms / 2}}, **extra}
+
+
+def test_findings_say_where_the_papers_order_fails():
+  rows = {m: _row(m, p) for m, p in (("ego_mlp", 0.78), ("sft_none", 0.74), ("sft_dynamics", 0.766),
+                                     ("rft_none", 0.755), ("rft_dynamics", 0.775))}
+  found = report.order_findings(rows)
+  assert "- Dynamics CoT helps SFT: 76.6 vs 74.0 PDMS (holds; the paper: it helps)." in found
+  assert any("RFT helps with Dynamics CoT: 77.5 vs 76.6" in f and "(holds" in f for f in found)
+  assert found[-1] == ("- Dynamics CoT + RFT (77.5) is NOT the best trained row in this run: ego_mlp scores "
+                       "78.0.")
+  rows["rft_dynamics"] = _row("rft_dynamics", 0.79)
+  assert report.order_findings(rows)[-1] == "- Dynamics CoT + RFT has the highest PDMS of the trained rows (79.0)."
+  rows["sft_dynamics"] = _row("sft_dynamics", 0.70)
+  assert "does NOT hold in this run" in report.order_findings(rows)[0]
+
+
+def test_report_from_stage_outputs(tmp_path):
+  wd = tmp_path
+  rows = [_row("expert", 0.95), _row("constant_velocity", 0.45), _row("ego_mlp", 0.78),
+          _row("sft_none", 0.74, validity=0.9, format_validity=0.92, latency_ms_batch1=6.5),
+          _row("sft_dynamics", 0.766, validity=0.89, format_validity=1.0, latency_ms_batch1=15.0),
+          _row("rft_none", 0.755), _row("rft_dynamics", 0.781)]
+  (wd / "evaluation").mkdir()
+  (wd / "evaluation" / "summary.json").write_text(json.dumps({"rows": rows}))
+  state = {"preset": "small", "commit": "abc123", "stages": {
+      "tokenizer": {"status": "done", "seconds": 464.0, "commit": "abc123"},
+      "sft_none": {"status": "running"}}}
+  path = report.write(str(wd), state)
+  text = open(path).read()
+  assert "| SFT w/o CoT " in text and "| DynVLA (Dynamics CoT + RFT) |" in text
+  assert "| yes | yes | yes | 90.0 | 95.0 | 85.0 | 100.0 | 70.0 | 78.1 |" in text  # training-stage table
+  assert "highest PDMS of the trained rows (78.1)" in text
+  assert "| tokenizer | 7:44 |" in text and "sft_none |" not in text.split("## Stages")[1]
+  assert "15.0" in text and "Commit `abc123`" in text
+  summary = json.load(open(wd / "summary.json"))
+  assert summary["pdms"]["rft_dynamics"] == pytest.approx(0.781) and len(summary["pdms"]) == 7
+  assert summary["stage_seconds"]["tokenizer"] == 464.0
+
+
+def test_tables_and_scene_count_check():
+  rows = [_row("expert", 0.95), _row("sft_dynamics", 0.766, validity=0.89, latency_ms_batch1=15.04)]
+  text = evaluate.main_table(rows)
+  assert "|  95.0 |" in text and "15.0 |" in text and "89.0" in text
+  assert evaluate.check_same_scenes(rows) == 16
+  rows[1] = {**rows[1], "count": 8}
+  with pytest.raises(ValueError, match="different test sets"):
+    evaluate.check_same_scenes(rows)
+
+
+def test_policy_and_baseline_inputs_are_checked(tmp_path):
+  with pytest.raises(ValueError, match="expected a finished SFT or RFT workdir"):
+    evaluate.policy_kind(str(tmp_path))
+  with pytest.raises(ValueError, match="no summary.json"):
+    evaluate.ego_mlp_row(str(tmp_path))
+  (tmp_path / "summary.json").write_text(json.dumps({"method": "sft_none"}))
+  with pytest.raises(ValueError, match="expected method 'ego_status_mlp'"):
+    evaluate.ego_mlp_row(str(tmp_path))
