@@ -7,7 +7,11 @@ STAMP := $(VENV)/.installed
 PRESET ?= small
 WORKDIR ?= runs/$(PRESET)
 
-.PHONY: install test run bench lint clean
+VERIFY_VENV := .venv-verify
+VPY := $(VERIFY_VENV)/bin/python
+VSTAMP := $(VERIFY_VENV)/.installed
+
+.PHONY: install test run bench lint clean verify
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,18 +21,28 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The LPIPS reference check in its own venv: torch, torchvision and lpips (the `verify` extra) stay out
+# of .venv. About 6.4 GB and 2.5 min to build (torch 2.14.1 is a CUDA build; pip takes it from local files).
+$(VSTAMP): pyproject.toml
+	@test -x $(VPY) || $(PYTHON) -m venv $(VERIFY_VENV)
+	$(VPY) -m pip install --quiet --upgrade pip
+	$(VPY) -m pip install --quiet -e ".[verify]"
+	@touch $(VSTAMP)
+
+verify: $(VSTAMP)
+	$(VPY) -m pytest -q -s tests_verify
+
 test: $(STAMP)
 	$(PY) -m pytest -q
 
 run: $(STAMP)
-	$(PY) -m experiments.world --preset $(PRESET) --workdir $(WORKDIR)/world --cache-dir $(WORKDIR)/cache
-	$(PY) -m experiments.score --preset $(PRESET) --workdir $(WORKDIR)/score --cache-dir $(WORKDIR)/cache
+	$(PY) -m experiments.pipeline --preset $(PRESET) --workdir $(WORKDIR)
 
 lint: $(STAMP)
-	$(PY) -m ruff check dynvla_jax experiments benchmarks tests
+	$(PY) -m ruff check dynvla_jax experiments benchmarks tests tests_verify
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.world_throughput --preset small
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) $(VERIFY_VENV) .pytest_cache

@@ -1,12 +1,15 @@
 """Train-step throughput and model-FLOPs utilization (MFU) of the Dynamics Tokenizer.
 
     python -m benchmarks.tokenizer_throughput --preset small [--steps 30] [key=value overrides]
+    python -m benchmarks.tokenizer_throughput --preset small --perceptual lpips --lpips-weights W
 
 Prints one JSON object: steps/s and examples/s of the jitted train step (synthetic batches of the
 preset's shapes, no world data needed), model FLOPs per step (counted analytically: every matmul of
 the forward pass, x3 for forward + backward, the usual MFU convention; XLA's own cost analysis is
 printed beside it), this machine's fp32 matmul peak (measured here with a large jnp matmul) and
-MFU = model FLOPs/s / peak. A benchmark, not a test.
+MFU = model FLOPs/s / peak. With LPIPS as the perceptual term its trunk counts too: 3 VGG16 passes
+per example (forward on the prediction and the target, backward to the prediction's pixels; its weights
+are frozen). A benchmark, not a test.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dynvla_jax.models import dynamics_tokenizer as dt
+from dynvla_jax.models import lpips as lpips_lib
 from dynvla_jax.stages import tokenizer as stage
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.train import optimizer
@@ -89,7 +93,9 @@ def run(cfg: stage.TokenizerStageConfig, steps: int, peak: float | None = None) 
                       ego_motion=np.zeros((cfg.loop.batch_size, 2, 3), np.float32))
   task = stage.make_task(cfg, clips)
   tx = optimizer.make(cfg.optim, cfg.loop.steps)
-  st, shardings = state_lib.init_train_state(task.init, tx, jax.random.key(0), mesh)
+  # Init inputs as the train loop passes them (codebook data init, the LPIPS weights).
+  init_args = () if task.init_batch is None else (sharding.put_replicated(task.init_batch(), mesh),)
+  st, shardings = state_lib.init_train_state(task.init, tx, jax.random.key(0), mesh, *init_args)
   raw = state_lib.make_train_step(task.loss, tx, optimizer.schedule(cfg.optim, steps), task.post_update)
   step = state_lib.jit_train_step(raw, shardings, mesh)
   dev_batch = sharding.shard_batch(batch, mesh)
@@ -108,10 +114,13 @@ def run(cfg: stage.TokenizerStageConfig, steps: int, peak: float | None = None) 
   jax.block_until_ready((st, m))
   dt_s = (time.perf_counter() - t) / steps
   fwd = forward_flops(cfg.model)
+  if cfg.loss.perceptual_kind == "lpips" and cfg.model.image_branch:
+    fwd["lpips"] = lpips_lib.vgg_forward_flops(*cfg.model.image_size)  # x3 below: 2 forward + 1 backward
   model_flops = 3 * sum(fwd.values()) * cfg.loop.batch_size
   peak = peak or measure_peak()
   return {
       "device": str(jax.devices()[0].device_kind), "cpu_count": os.cpu_count(),
+      "perceptual": cfg.loss.perceptual_kind,
       "platform": platform.machine(),
       # Other jobs on a shared machine lower both the peak and the step rate; MFU, their ratio, less so.
       "load_average_1min": os.getloadavg()[0],
@@ -129,9 +138,13 @@ def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__)
   p.add_argument("--preset", default="small", help=f"one of {stage.PRESETS.names}")
   p.add_argument("--steps", type=int, default=20, help="timed steps")
+  p.add_argument("--perceptual", choices=("ssim", "lpips", "none"), default=None,
+                 help="perceptual loss (default: the preset's)")
+  p.add_argument("--lpips-weights", default=None, help="LPIPS weights .npz (experiments.convert_lpips)")
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
   args = p.parse_args(argv)
   cfg = stage.get_config(args.preset, **config_lib.parse_overrides(args.overrides))
+  cfg = stage.resolve_perceptual(stage.perceptual_from_flags(cfg, args.perceptual, args.lpips_weights))
   out = {"preset": args.preset, **run(cfg, args.steps)}
   print(json.dumps(out, indent=1))
   return 0

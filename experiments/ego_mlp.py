@@ -20,7 +20,7 @@ from dynvla_jax.train import config as config_lib
 
 def main(argv=None) -> int:
   args = config_lib.parse_cli(argv, ego_mlp.PRESETS, description=__doc__)
-  summary = ego_mlp.main(args.config, args.workdir, overwrite=args.overwrite)
+  summary = ego_mlp.main(args.config, args.workdir, overwrite=args.overwrite, mesh=args.mesh)
   o, cv, t = summary["overall"], summary["constant_velocity"], summary["training"]
   print(table.pdms_table({"Ego Status MLP": o, "Constant velocity": cv},
                          title=f"{args.preset} world, {summary['count']} test samples"))

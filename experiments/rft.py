@@ -33,12 +33,12 @@ def parse(argv=None) -> config_lib.CliArgs:
     over["grpo.group"] = args.extra["group"]
   cfg = config_lib.override(args.config, over) if over else args.config
   return config_lib.CliArgs(config=cfg, preset=args.preset, workdir=args.workdir, overwrite=args.overwrite,
-                            extra=args.extra)
+                            extra=args.extra, mesh=args.mesh)
 
 
 def main(argv=None) -> int:
   args = parse(argv)
-  summary = rft.main(args.config, args.workdir, overwrite=args.overwrite)
+  summary = rft.main(args.config, args.workdir, overwrite=args.overwrite, mesh=args.mesh)
   keys = ("method", "overall", "validity", "format_validity", "sft")
   print(json.dumps({k: summary[k] for k in keys if k in summary}, indent=1))
   return 0

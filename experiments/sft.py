@@ -36,12 +36,12 @@ def parse(argv=None) -> config_lib.CliArgs:
       over[key] = args.extra[flag]
   cfg = config_lib.override(args.config, over) if over else args.config
   return config_lib.CliArgs(config=cfg, preset=args.preset, workdir=args.workdir, overwrite=args.overwrite,
-                            extra=args.extra)
+                            extra=args.extra, mesh=args.mesh)
 
 
 def main(argv=None) -> int:
   args = parse(argv)
-  summary = sft.main(args.config, args.workdir, overwrite=args.overwrite)
+  summary = sft.main(args.config, args.workdir, overwrite=args.overwrite, mesh=args.mesh)
   keys = ("method", "overall", "validity", "format_validity", "dynamics_accuracy", "constant_velocity",
           "latency_ms_batch1")
   print(json.dumps({k: summary[k] for k in keys if k in summary}, indent=1))

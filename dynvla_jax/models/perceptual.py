@@ -1,7 +1,8 @@
 """Pluggable perceptual losses for the tokenizer's image reconstruction term.
 
-The paper's L_recon^img is MSE + LPIPS (Section 3.1, Appendix B). LPIPS needs pretrained VGG/AlexNet
-weights and has its own issue; until it lands, the default perceptual term is 1 - SSIM from dm-pix.
+The paper's L_recon^img is MSE + LPIPS (Section 3.1, Appendix B). LPIPS (``models.lpips``, Zhang et al.
+2018) needs pretrained VGG16 weights from a file, so the default perceptual term is 1 - SSIM from dm-pix
+and ``"lpips"`` is selected with a weights file (``WEIGHTED`` below; the tokenizer stage binds the weights).
 A new loss registers itself with ``register(name, fn)``, where ``fn(pred, target) -> [B]`` takes float
 images [B, H, W, 3] in [0, 1] and returns a per-image loss (lower is better), and is picked by name
 through the stage config (``loss.perceptual_kind``).
@@ -75,3 +76,8 @@ def no_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
 
 register("ssim", ssim_loss)
 register("none", no_loss)
+
+# Perceptual terms that need a weights file: their functions take the weights as a first argument
+# (``models.lpips.lpips(params, pred, target)``) and the stage binds them inside the traced loss, where
+# the weights are a jit argument rather than a compile-time constant.
+WEIGHTED: tuple[str, ...] = ("lpips",)

@@ -414,7 +414,7 @@ OUTPUTS = ("summary.json",)
 
 
 def main(config: EgoMLPConfig, workdir: str, *, overwrite: bool = False,
-         dataset: dataset_lib.DrivingDataset | None = None) -> dict[str, Any]:
+         dataset: dataset_lib.DrivingDataset | None = None, mesh: Any = None) -> dict[str, Any]:
   """Train (or resume) in ``workdir``, score the test split, write and return ``summary.json``.
 
   Args:
@@ -424,6 +424,7 @@ def main(config: EgoMLPConfig, workdir: str, *, overwrite: bool = False,
     dataset: read train / test samples from this ``DrivingDataset`` instead of the config's world
       (e.g. a ``ShardDataset`` of converted NAVSIM data, or a world of other split sizes in tests); it is
       not part of the saved config, so a resume must pass the same one.
+    mesh: the training device mesh (``train.sharding.make_mesh``; default every device on data).
 
   Returns:
     {"method", "overall", "per_family", "count", "count_per_family", "constant_velocity" (its overall
@@ -438,7 +439,7 @@ def main(config: EgoMLPConfig, workdir: str, *, overwrite: bool = False,
   check_data(test)
   t_data = time.perf_counter() - t_start
 
-  result = loop.train(make_task(config, train), config.optim, config.loop, workdir)
+  result = loop.train(make_task(config, train), config.optim, config.loop, workdir, mesh=mesh)
   t_train = time.perf_counter() - t_start - t_data
 
   planner = load(workdir)

@@ -148,6 +148,13 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
   closed = _load(os.path.join(workdir, "closed_loop", "summary.json"))
   if closed and closed.get("table"):
     lines += ["## Closed loop (Bench2Drive-style)", "", closed["table"], ""]
+  studies = [(name, _load(os.path.join(workdir, "ablations", f"{name}.json"))) for name in
+             ("horizon", "tokens", "tokenizer", "cot")]
+  studies = [(name, st) for name, st in studies if st]
+  if studies:
+    lines += ["## Ablations (`python -m experiments.ablate`)", ""]
+    for name, st in studies:
+      lines += [f"**{name}** ([ablations/{name}.md](ablations/{name}.md))", "", st["table"], ""]
   lines += ["## Stages", "", "| stage | wall time | commit | config |", "|---|---:|---|---|"]
   total = 0.0
   for name, rec in state.get("stages", {}).items():

@@ -52,6 +52,7 @@ from dynvla_jax.train import checkpoints
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.train import loop
 from dynvla_jax.train import metrics as metrics_lib
+from dynvla_jax.train import sharding
 from dynvla_jax.world import config as wconfig
 from dynvla_jax.world import dataset
 
@@ -261,16 +262,20 @@ def score_rewards(trajectory: jax.Array, valid: jax.Array, valid_format: jax.Arr
 
 
 def rollout(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables,
-            grpo: GRPOConfig, params: Any, ref_params: Any, batch: RFTBatch, key: jax.Array
-            ) -> tuple[dict[str, jax.Array], dict[str, jax.Array]]:
+            grpo: GRPOConfig, params: Any, ref_params: Any, batch: RFTBatch, key: jax.Array,
+            mesh: jax.sharding.Mesh | None = None) -> tuple[dict[str, jax.Array], dict[str, jax.Array]]:
   """G sampled sequences per context with advantages and reference log-probs (no gradient), and metrics.
 
-  Rows of the returned arrays are (context, sample) pairs, context-major (each group contiguous).
+  Rows of the returned arrays are (context, sample) pairs, context-major (each group contiguous). With
+  a ``mesh`` the contexts, their groups and every returned row are pinned to the data-parallel axes
+  (a group stays on the device of its context, so scoring and advantages need no communication);
+  the values do not depend on the mesh (tested against one device).
   """
   g = grpo.group
   keys = jax.random.split(key, g)
   gen = decoding.generate_group(model, params, vocab, batch.images, batch.text, batch.ego_state, keys,
                                 grpo.decode_config())  # [B, G, L]
+  gen = sharding.constrain_batch(gen, mesh)
   plan = planner_lib.decode_plan(vocab, tables, gen)
   reward, r_traj, r_fmt, finite = score_rewards(plan.trajectory, plan.valid, plan.valid_format, batch, grpo)
   adv, same = group_advantages(reward, grpo.adv_eps)
@@ -280,8 +285,8 @@ def rollout(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fast_jax.F
   ref_logp = decoding.sequence_logps(model, ref_params, rep(batch.images), rep(batch.text),
                                      rep(batch.ego_state), tokens)
   mask = jnp.arange(length)[None] < gen.length.reshape(-1)[:, None]
-  out = {"tokens": tokens, "old_logp": gen.logps.reshape(b * g, length), "ref_logp": ref_logp,
-         "adv": adv.reshape(-1), "mask": mask}
+  out = sharding.constrain_batch({"tokens": tokens, "old_logp": gen.logps.reshape(b * g, length),
+                                  "ref_logp": ref_logp, "adv": adv.reshape(-1), "mask": mask}, mesh)
   metrics = {"reward/mean": jnp.mean(reward), "reward/pdms": jnp.mean(r_traj),
              "reward/format": jnp.mean(r_fmt), "reward/valid": jnp.mean(plan.valid.astype(jnp.float32)),
              "reward/non_finite": jnp.mean((~finite).astype(jnp.float32)),
@@ -312,14 +317,18 @@ def make_loss(model: policy_lib.Policy, grpo: GRPOConfig):
 
 
 def make_train_step(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables,
-                    grpo: GRPOConfig):
-  """(tx, lr) -> the pure RFT step (state, batch, rng) -> (state, metrics) for ``loop.Task.train_step``."""
+                    grpo: GRPOConfig, mesh: jax.sharding.Mesh | None = None):
+  """(tx, lr) -> the pure RFT step (state, batch, rng) -> (state, metrics) for ``loop.Task.train_step``.
+
+  ``mesh``: the training mesh, so that the rollouts are sharded over its data-parallel axes.
+  """
   loss_fn = make_loss(model, grpo)
 
   def factory(tx, lr):
     def step(state, batch, rng):
       rng = jax.random.fold_in(rng, state.step)
-      roll, roll_metrics = rollout(model, vocab, tables, grpo, state.params, state.extra["ref"], batch, rng)
+      roll, roll_metrics = rollout(model, vocab, tables, grpo, state.params, state.extra["ref"], batch, rng,
+                                   mesh)
 
       def update(carry, _):
         params, opt_state = carry
@@ -361,8 +370,12 @@ OUTPUTS = ("summary.json", "fast")
 
 
 def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
-         ds: dataset.DrivingDataset | None = None) -> dict[str, Any]:
-  """Fine-tune (or resume) in ``workdir`` from ``config.data.sft_dir``; evaluate on test; write summary.json."""
+         ds: dataset.DrivingDataset | None = None, mesh: jax.sharding.Mesh | None = None) -> dict[str, Any]:
+  """Fine-tune (or resume) in ``workdir`` from ``config.data.sft_dir``; evaluate on test; write summary.json.
+
+  ``mesh``: the training device mesh (``train.sharding.make_mesh``; default every device on data); the
+  rollouts are sharded over it too.
+  """
   t_start = time.perf_counter()
   base, sft_assets, sft_cfg = load_sft(config.data.sft_dir)
   if sft_cfg.data.world_preset != config.world_preset:
@@ -396,16 +409,19 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
     return params, {"ref": params}
 
   n = len(contexts)
+  mesh = mesh or sharding.make_mesh()
   task = loop.Task(
       init=init, init_batch=lambda: sft_params, loss=None,
       batch=lambda s: contexts.batch(sft.train_indices(n, s, config.loop.batch_size, config.loop.seed), vocab),
-      train_step=make_train_step(model, vocab, base.tables, config.grpo), loss_terms=("loss",),
+      local_batch=lambda s, rows: contexts.batch(
+          sft.train_indices(n, s, config.loop.batch_size, config.loop.seed)[rows], vocab),
+      train_step=make_train_step(model, vocab, base.tables, config.grpo, mesh), loss_terms=("loss",),
       progress_keys=("loss", "reward/mean", "reward/pdms", "reward/format", "grpo/kl"),
       inference_params=lambda s: s.params, assets=assets)
   optim = config.optim
   if config.grpo.inner_updates > 1 and not optim.decay_steps:
     optim = dataclasses.replace(optim, decay_steps=config.loop.steps * config.grpo.inner_updates)
-  result = loop.train(task, optim, config.loop, workdir)
+  result = loop.train(task, optim, config.loop, workdir, mesh=mesh)
   t_train = time.perf_counter() - t_start - t_data
 
   # Evaluation on the SFT run's test samples; the starting SFT policy is scored the same way beside it.

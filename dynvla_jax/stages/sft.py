@@ -41,6 +41,7 @@ from dynvla_jax.actions import fast_jax
 from dynvla_jax.metrics import baselines
 from dynvla_jax.models import dynamics_tokenizer as dt
 from dynvla_jax.models import policy as policy_lib
+from dynvla_jax.policy import cot as cot_lib
 from dynvla_jax.policy import decoding
 from dynvla_jax.policy import planner as planner_lib
 from dynvla_jax.policy import vocab as vocab_lib
@@ -52,7 +53,9 @@ from dynvla_jax.world import config as wconfig
 from dynvla_jax.world import dataset
 from dynvla_jax.world import text
 
-COT_MODES: tuple[str, ...] = ("none", "dynamics")
+# "meta" (speed intent x direction text tokens) and "bev" (the future BEV as a grid of class tokens) are
+# the CoT-design stand-ins of the paper's ablation (dynvla_jax.policy.cot).
+COT_MODES: tuple[str, ...] = ("none", "dynamics", "meta", "bev")
 STAGE = "sft"
 
 
@@ -117,8 +120,9 @@ class SFTConfig:
   """Everything stage 2 reads. ``model.vocab_size`` / ``max_len`` are set from the vocabulary."""
 
   name: str = STAGE
-  cot: str = "dynamics"  # "dynamics" (Dynamics CoT) or "none" (actions only, K = 0)
-  horizon: int = 2  # K, dynamics steps in the CoT (paper default 2: 16 tokens); ignored for cot="none"
+  cot: str = "dynamics"  # "dynamics" (Dynamics CoT), "none" (actions only, K = 0), "meta" or "bev" (ablation)
+  horizon: int = 2  # K, dynamics steps in the CoT (paper default 2: 16 tokens); ignored unless cot="dynamics"
+  bev_grid: int = 8  # cot="bev": the future BEV as bev_grid x bev_grid class tokens
   model: policy_lib.PolicyConfig = policy_lib.PolicyConfig()
   fast: fast.FastConfig = fast.FastConfig()
   data: SFTDataConfig = SFTDataConfig()
@@ -137,14 +141,25 @@ class SFTConfig:
                        f"{self.data.world_preset!r}, got {self.horizon!r}")
     if self.cot == "dynamics" and self.horizon == 0:
       raise ValueError("SFTConfig.horizon: expected >= 1 for cot='dynamics' (use cot='none' for K = 0)")
+    if self.cot == "bev" and (w.bev_height % self.bev_grid or w.bev_width % self.bev_grid):
+      raise ValueError(f"SFTConfig.bev_grid: expected a divisor of the BEV size ({w.bev_height}, {w.bev_width}) "
+                       f"of world preset {self.data.world_preset!r}, got {self.bev_grid!r}")
     if self.model.image_size != (w.image_height, w.image_width):
       raise ValueError(f"SFTConfig.model.image_size: expected {(w.image_height, w.image_width)} of world "
                        f"preset {self.data.world_preset!r}, got {self.model.image_size}")
 
   @property
   def k(self) -> int:
-    """The effective horizon K (0 without CoT)."""
-    return self.horizon if self.cot == "dynamics" else 0
+    """The effective horizon K: CoT steps (0 without CoT; one step of the meta / BEV tokens)."""
+    return {"dynamics": self.horizon, "none": 0}.get(self.cot, 1)
+
+  def cot_layout(self, tok_ident: dict[str, Any]) -> Any:
+    """The slot layout of the CoT segment (``token_range`` / ``vocab_size``)."""
+    if self.cot == "meta":
+      return cot_lib.MetaLayout()
+    if self.cot == "bev":
+      return cot_lib.BevLayout(self.bev_grid)
+    return _tokenizer_layout(tok_ident)
 
   def world_config(self) -> wconfig.WorldConfig:
     return wconfig.get_world_config(self.data.world_preset)
@@ -296,6 +311,16 @@ def _encode_dynamics(tok: dt.Tokenizer | None, params: Any, images: np.ndarray, 
   return np.concatenate(out).astype(np.int32)
 
 
+def _cot_tokens(cfg: SFTConfig, samples: Any, tok: dt.Tokenizer | None, tok_params: Any,
+                images: np.ndarray) -> np.ndarray:
+  """The CoT tokens of ``samples``: dynamics tokens for every k < k_max, or the meta / BEV tokens."""
+  if cfg.cot == "meta":
+    return cot_lib.meta_tokens(np.asarray(samples.trajectory), np.asarray(samples.ego_state))
+  if cfg.cot == "bev":
+    return cot_lib.bev_tokens(np.asarray(samples.bev)[:, 1], cfg.bev_grid)  # BEV_{t+1}
+  return _encode_dynamics(tok, tok_params, images, images.shape[1] - 2)
+
+
 def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None, tok_params: Any,
                 tok_ident: dict[str, Any], fast_tok: fast.FastTokenizer, cache_dir: str,
                 samples: Any = None, ds: dataset.DrivingDataset | None = None) -> SFTData:
@@ -308,8 +333,11 @@ def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None,
   ds = ds or world_dataset(cfg)
   source = ds.cfg.to_dict() if hasattr(ds, "cfg") else {"dataset": type(ds).__name__,
                                                            "root": getattr(ds, "root", None)}
-  key = json.dumps({"world": source, "split": split, "size": size, "tokenizer": tok_ident.get("tokenizer"),
-                    "tokenizer_step": tok_ident.get("step")}, sort_keys=True, default=str)
+  key = {"world": source, "split": split, "size": size, "tokenizer": tok_ident.get("tokenizer"),
+         "tokenizer_step": tok_ident.get("step")}
+  if cfg.cot in ("meta", "bev"):  # their CoT tokens replace the dynamics tokens in the cached arrays
+    key["cot"] = cfg.cot if cfg.cot == "meta" else f"bev{cfg.bev_grid}"
+  key = json.dumps(key, sort_keys=True, default=str)
   path = os.path.join(cache_dir, f"sft_{split}_{size}_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
   cached = [f for f in SFTData.FIELDS if f not in ("actions", "num_actions")]
   if os.path.exists(path):
@@ -326,7 +354,7 @@ def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None,
               "ego_state": np.asarray(samples.ego_state, np.float32),
               "trajectory": np.asarray(samples.trajectory, np.float32),
               "family": np.asarray(samples.family, np.int32),
-              "dynamics": _encode_dynamics(tok, tok_params, images, images.shape[1] - 2)}
+              "dynamics": _cot_tokens(cfg, samples, tok, tok_params, images)}
     os.makedirs(cache_dir, exist_ok=True)
     tmp = path + ".tmp.npz"
     np.savez(tmp, **arrays)
@@ -426,6 +454,8 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
   return loop.Task(init=init, loss=loss_fn,
                    batch=lambda s: make_batch(data, train_indices(n, s, cfg.loop.batch_size, cfg.loop.seed),
                                               vocab),
+                   local_batch=lambda s, rows: make_batch(
+                       data, train_indices(n, s, cfg.loop.batch_size, cfg.loop.seed)[rows], vocab),
                    loss_terms=terms, progress_keys=("loss",) + terms + tuple(
                        f"acc/{t.split('/')[1]}" for t in terms), assets=assets)
 
@@ -561,7 +591,7 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
   test_samples = load_samples(ds, "test", n_test) if with_test else None
   test = build_split(config, "test", n_test, tok, tok_params, tok_ident, fast_tok, cache,
                      test_samples, ds) if with_test else None
-  vocab = vocab_lib.Vocab.create(_tokenizer_layout(tok_ident), fast_tok, len(text.WORDS), config.k)
+  vocab = vocab_lib.Vocab.create(config.cot_layout(tok_ident), fast_tok, len(text.WORDS), config.k)
   model_cfg = dataclasses.replace(config.model, vocab_size=vocab.size, max_len=vocab.max_len)
   fast_dir = config.data.fast_dir and os.path.abspath(config.data.fast_dir) or "fast"
   assets = {"stage": config.name, "policy_config": config_lib.to_dict(model_cfg), "vocab": vocab.to_dict(),
@@ -572,10 +602,11 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
 
 
 def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
-         ds: dataset.DrivingDataset | None = None) -> dict[str, Any]:
+         ds: dataset.DrivingDataset | None = None, mesh: Any = None) -> dict[str, Any]:
   """Train (or resume) in ``workdir``, evaluate on the test split, write summary.json; return it.
 
-  ``ds``: the data source (default the built-in world of ``config.data.world_preset``).
+  ``ds``: the data source (default the built-in world of ``config.data.world_preset``). ``mesh``: the
+  training device mesh (``train.sharding.make_mesh``; default every device on data).
   """
   t_start = time.perf_counter()
   resumed = loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS,
@@ -587,7 +618,7 @@ def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
   ctx = prepare(config, workdir, ds=ds)
   t_data = time.perf_counter() - t_start
   result = loop.train(make_task(config, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"]),
-                      config.optim, config.loop, workdir)
+                      config.optim, config.loop, workdir, mesh=mesh)
   t_train = time.perf_counter() - t_start - t_data
   planner, _ = load(workdir, decode=config.eval.decode_config(), fallback=config.eval.fallback)
   summary = {"method": f"sft_{config.cot}", "cot": config.cot, "horizon": config.k,
@@ -602,7 +633,7 @@ def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
       "steps_per_sec": float(np.median(rates)) if rates else None,
       "final": {k: v for k, v in last.items() if k.startswith(("loss", "acc"))},
       "data_seconds": t_data, "train_seconds": t_train, "train_samples": len(ctx["train"]),
-      "vocab_size": ctx["vocab"].size, "max_len": ctx["vocab"].max_len,
+      "vocab_size": ctx["vocab"].size, "max_len": ctx["vocab"].max_len, "cot_tokens": ctx["vocab"].num_dyn_tokens,
       "mean_action_tokens": float(np.mean(ctx["train"].num_actions)),
   }
   summary["training"]["total_seconds"] = time.perf_counter() - t_start

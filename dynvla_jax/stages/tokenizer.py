@@ -10,10 +10,15 @@ exist (BEV starts at t = image frame 1). Each step draws a batch of clips (epoch
 the train pool) and one random j per clip, both from ``(seed, step)`` only, so a resumed run sees the
 same batches. Evaluation uses every (clip, j) pair of the val split.
 
-Loss (Section 3.1):  L = w_mse MSE + w_perc (1 - SSIM) + w_bev CE + w_vq L_VQ + w_act L_act, with the
-paper's weights 1.0 / 1.0 / 0.1 / 1.0 / 1.0 (LPIPS is replaced by 1 - SSIM until its own issue lands;
-``loss.perceptual_kind`` picks it). MSE is taken on images scaled to [-1, 1]; L_act is the squared L2
-norm of the action error after dividing each of (dx, dy, dyaw) by ``model.action_scale``.
+Loss (Section 3.1):  L = w_mse MSE + w_perc P + w_bev CE + w_vq L_VQ + w_act L_act, with the paper's
+weights 1.0 / 1.0 / 0.1 / 1.0 / 1.0. The perceptual term P is picked by ``loss.perceptual_kind``:
+1 - SSIM (``"ssim"``, the default) or LPIPS-VGG16 (``"lpips"``, the paper's; ``models.lpips``, Zhang et
+al. 2018), which needs a converted weights file (``loss.lpips_weights``). A config that asks for LPIPS
+without weights (the ``paper`` preset) falls back to SSIM with one warning line (``resolve_perceptual``);
+the explicit ``--perceptual lpips`` flag without weights is an error (``perceptual_from_flags``). The
+LPIPS weights ride in the train state's ``extra`` (frozen, a jit argument rather than a constant; they
+are checkpointed with it). MSE is taken on images scaled to [-1, 1]; L_act is the squared L2 norm of
+the action error after dividing each of (dx, dy, dyaw) by ``model.action_scale``.
 
 Public API for later stages: ``load(workdir) -> (Tokenizer, params)`` restores a trained tokenizer
 (validated against its stored config); then ``tokenizer.encode(params, O_t, O_t1)`` gives the tokens.
@@ -22,9 +27,11 @@ Public API for later stages: ``load(workdir) -> (Tokenizer, params)`` restores a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
+import sys
 import time
 from typing import Any
 
@@ -35,6 +42,7 @@ from flax import struct
 from tqdm import tqdm
 
 from dynvla_jax.models import dynamics_tokenizer as dt
+from dynvla_jax.models import lpips as lpips_lib
 from dynvla_jax.models import perceptual
 from dynvla_jax.models import vq as vq_lib
 from dynvla_jax.train import checkpoints
@@ -52,7 +60,9 @@ class LossConfig:
 
   mse: float = 1.0  # image MSE (on [-1, 1] images)
   perceptual: float = 1.0  # image perceptual term (paper: LPIPS)
-  perceptual_kind: str = "ssim"  # registered in models.perceptual: "ssim" (1 - SSIM) or "none"
+  # "ssim" (1 - SSIM), "lpips" (LPIPS-VGG16, needs lpips_weights) or "none"; see models.perceptual.
+  perceptual_kind: str = "ssim"
+  lpips_weights: str = ""  # LPIPS weights file (.npz written by experiments.convert_lpips)
   bev: float = 0.1  # BEV cross-entropy (lambda_bev)
   vq: float = 1.0  # VQ loss (lambda_vq)
   act: float = 1.0  # action regularization (lambda_act-reg)
@@ -61,9 +71,9 @@ class LossConfig:
     for f in ("mse", "perceptual", "bev", "vq", "act"):
       if getattr(self, f) < 0:
         raise ValueError(f"LossConfig.{f}: expected a weight >= 0, got {getattr(self, f)!r}")
-    if self.perceptual_kind not in perceptual.names():
-      raise ValueError(f"LossConfig.perceptual_kind: expected one of {perceptual.names()}, "
-                       f"got {self.perceptual_kind!r}")
+    kinds = perceptual.names() + perceptual.WEIGHTED
+    if self.perceptual_kind not in kinds:
+      raise ValueError(f"LossConfig.perceptual_kind: expected one of {kinds}, got {self.perceptual_kind!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,10 +202,14 @@ def _base() -> TokenizerStageConfig:
 
 
 def _paper() -> TokenizerStageConfig:
-  """Appendix B exactly: hidden 1024, L_Enc 12, L_Dec 8, batch 32, 200k steps, peak lr 1e-4, 1k warm-up."""
+  """Appendix B exactly: hidden 1024, L_Enc 12, L_Dec 8, batch 32, 200k steps, peak lr 1e-4, 1k warm-up.
+
+  The perceptual term is the paper's LPIPS; without ``loss.lpips_weights`` it falls back to SSIM.
+  """
   return TokenizerStageConfig(
       model=_model_for_world("paper", patch_size=16, bev_patch_size=16, **dt.VARIANTS["paper"],
                              dtype="bfloat16", remat=True),
+      loss=LossConfig(perceptual_kind="lpips"),
       data=DataConfig(world_preset="paper"),
       optim=config_lib.OptimConfig(peak_lr=1e-4, warmup_steps=1000, b1=0.9, b2=0.95),
       loop=config_lib.LoopConfig(steps=200_000, batch_size=32, log_every=100, ckpt_every=5000))
@@ -211,6 +225,44 @@ PRESETS.register("debug", _tiny)  # the house "debug" variant of every stage
 
 def get_config(preset: str, **overrides: Any) -> TokenizerStageConfig:
   return PRESETS.get(preset, **overrides)
+
+
+def _with_loss(cfg: TokenizerStageConfig, **fields: Any) -> TokenizerStageConfig:
+  return dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, **fields))
+
+
+def perceptual_from_flags(cfg: TokenizerStageConfig, kind: str | None, weights: str | None
+                          ) -> TokenizerStageConfig:
+  """``cfg`` with the CLI's ``--perceptual KIND`` / ``--lpips-weights W`` applied.
+
+  ``--lpips-weights`` alone selects LPIPS (SSIM is the default only without weights). An explicit
+  ``--perceptual lpips`` with no weights file (neither the flag nor ``loss.lpips_weights``) raises
+  ValueError saying how to get one; so does ``--lpips-weights`` beside another ``--perceptual``.
+  """
+  if kind is None and weights:
+    kind = "lpips"
+  if weights and kind != "lpips":
+    raise ValueError(f"--lpips-weights is only read with --perceptual lpips, got --perceptual {kind}")
+  if kind is None:
+    return cfg
+  if kind == "lpips" and not (weights or cfg.loss.lpips_weights):
+    raise ValueError(f"--perceptual lpips needs --lpips-weights W. {lpips_lib.HOW_TO_GET}")
+  return _with_loss(cfg, perceptual_kind=kind, **({"lpips_weights": weights} if weights else {}))
+
+
+def resolve_perceptual(cfg: TokenizerStageConfig, warn: Any = None) -> TokenizerStageConfig:
+  """The config that runs: LPIPS asked for by the config without a weights file becomes SSIM.
+
+  Prints one warning line (to stderr, or through ``warn(line)``) when it falls back; the returned
+  config (the one saved to ``config.json``) then says ``ssim``.
+  """
+  if cfg.loss.perceptual_kind != "lpips" or cfg.loss.lpips_weights:
+    return cfg
+  line = ("warning: loss.perceptual_kind='lpips' but no loss.lpips_weights file: using the default "
+          "perceptual term 'ssim' instead (convert weights with experiments.convert_lpips and pass "
+          "--lpips-weights W)")
+  (warn or (lambda m: print(m, file=sys.stderr, flush=True)))(line)
+  return _with_loss(cfg, perceptual_kind="ssim")
 
 
 # Data -----------------------------------------------------------------------------------------------
@@ -277,8 +329,11 @@ class Clips:
                           bev_t=self.bev[clip, j - 1], bev_t1=self.bev[clip, j],
                           action=self.ego_motion[clip, j].astype(np.float32))
 
-  def train_batch(self, step: int, batch_size: int, seed: int) -> TokenizerBatch:
-    """Batch of train step ``step``: clips from per-epoch permutations, one random j per clip."""
+  def train_batch(self, step: int, batch_size: int, seed: int, rows: slice = slice(None)) -> TokenizerBatch:
+    """Batch of train step ``step``: clips from per-epoch permutations, one random j per clip.
+
+    ``rows``: build only these rows of it (one host's share in a multi-host run).
+    """
     n = len(self)
     pos = step * batch_size + np.arange(batch_size)
     epochs = pos // n
@@ -288,7 +343,7 @@ class Clips:
       clip[epochs == e] = perm[pos[epochs == e] % n]
     offs = self.pair_offsets
     j = offs[np.random.default_rng((seed, 2, step)).integers(0, len(offs), batch_size)]
-    return self.pairs(clip, j)
+    return self.pairs(clip[rows], j[rows])
 
   def all_pairs(self, max_pairs: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(clip, j) of every pair, clip-major; the first ``max_pairs`` if given."""
@@ -371,8 +426,13 @@ def cross_entropy(logits: jax.Array, labels: jax.Array) -> jax.Array:
 
 
 def compute_losses(cfg: TokenizerStageConfig, out: dict[str, jax.Array], aux: dict[str, Any],
-                   batch: TokenizerBatch) -> tuple[jax.Array, dict[str, jax.Array]]:
-  """Total loss and its (unweighted) terms ``loss/<term>``."""
+                   batch: TokenizerBatch, perceptual_fn: perceptual.PerceptualFn | None = None
+                   ) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """Total loss and its (unweighted) terms ``loss/<term>``.
+
+  ``perceptual_fn(pred, target) -> [B]`` (images in [0, 1]) replaces the registered loss named by
+  ``loss.perceptual_kind``; the weighted kinds (LPIPS) come in this way, bound to their weights.
+  """
   m, w = cfg.model, cfg.loss
   terms: dict[str, jax.Array] = {}
   total = jnp.zeros((), jnp.float32)
@@ -381,7 +441,8 @@ def compute_losses(cfg: TokenizerStageConfig, out: dict[str, jax.Array], aux: di
     pred = out["image"]
     terms["loss/mse"] = jnp.mean((pred - target) ** 2)
     if w.perceptual_kind != "none":
-      terms["loss/perceptual"] = jnp.mean(perceptual.get(w.perceptual_kind)((pred + 1) / 2, (target + 1) / 2))
+      fn = perceptual_fn or perceptual.get(w.perceptual_kind)
+      terms["loss/perceptual"] = jnp.mean(fn((pred + 1) / 2, (target + 1) / 2))
       total += w.perceptual * terms["loss/perceptual"]
     total += w.mse * terms["loss/mse"]
   if m.bev_branch:
@@ -419,26 +480,47 @@ def data_init_codebooks(model_cfg: dt.TokenizerConfig, params: Any, batch: Token
   return params
 
 
-def make_task(cfg: TokenizerStageConfig, train: Clips) -> loop.Task:
-  """The tokenizer as a ``loop.Task``: init, loss, batches, codebook bookkeeping, metrics."""
+def make_task(cfg: TokenizerStageConfig, train: Clips, lpips_params: Any = None) -> loop.Task:
+  """The tokenizer as a ``loop.Task``: init, loss, batches, codebook bookkeeping, metrics.
+
+  With ``loss.perceptual_kind == "lpips"`` the LPIPS weights are ``lpips_params`` or else read from
+  ``loss.lpips_weights`` (ValueError / FileNotFoundError saying how to get them); they enter the train
+  state's ``extra["lpips"]`` through ``init``'s inputs (``Task.init_batch``).
+  """
+  if cfg.loss.perceptual_kind == "lpips" and lpips_params is None:
+    lpips_params = lpips_lib.load(cfg.loss.lpips_weights)
+  if cfg.loss.perceptual_kind != "lpips":
+    lpips_params = None
   model = dt.DynamicsTokenizer(cfg.model)
   tok = dt.Tokenizer(cfg.model)
   books = cfg.model.codebooks
   check_batch(train.pairs(np.arange(min(2, len(train))), train.pair_offsets[:1].repeat(min(2, len(train)))),
               cfg.model)
 
-  def init(rng, batch=None):
+  def init(rng, inputs=None):
+    # inputs: {"codes": a batch for the codebooks' data init, "lpips": LPIPS weights}, each optional.
+    inputs = inputs or {}
     k_model, k_codes = jax.random.split(rng)
     params = model.init(k_model, *tok.dummy_inputs())["params"]
-    if batch is not None:
-      params = data_init_codebooks(cfg.model, params, batch, k_codes)
+    if "codes" in inputs:
+      params = data_init_codebooks(cfg.model, params, inputs["codes"], k_codes)
     usage = {name: jnp.full((size,), 1.0 / size, jnp.float32) for name, size in books.items()}
-    return params, {"usage": usage}
+    extra = {"usage": usage}
+    if "lpips" in inputs:
+      extra["lpips"] = inputs["lpips"]  # frozen: no gradient reaches extra, and the loss passes it on
+    return params, extra
 
   def loss_fn(params, extra, batch, rng):
     del rng  # the tokenizer is deterministic (no dropout)
     out, aux = model.apply({"params": params}, batch.obs_t, batch.obs_t1, batch.bev_t)
-    total, terms = compute_losses(cfg, out, aux, batch)
+    perceptual_fn, kept = None, {}
+    if lpips_params is not None:
+      if "lpips" not in extra:
+        raise ValueError("tokenizer task: loss.perceptual_kind='lpips' needs the LPIPS weights in the train "
+                         "state: initialise with task.init(rng, task.init_batch())")
+      kept = {"lpips": extra["lpips"]}
+      perceptual_fn = functools.partial(lpips_lib.lpips, extra["lpips"])
+    total, terms = compute_losses(cfg, out, aux, batch, perceptual_fn)
     metrics = dict(terms)
     usage = {}
     for name, a in aux["vq"].items():
@@ -448,7 +530,7 @@ def make_task(cfg: TokenizerStageConfig, train: Clips) -> loop.Task:
     n_ego = cfg.model.n_ego
     e = aux["e"]
     pools = {"ego": e[:, :n_ego], "env": e[:, n_ego:]} if cfg.model.decouple else {"joint": e}
-    return total, {"metrics": metrics, "extra": {"usage": usage},
+    return total, {"metrics": metrics, "extra": {"usage": usage, **kept},
                    "vq_inputs": {k: v.reshape(-1, v.shape[-1]) for k, v in pools.items()}}
 
   post_update = None
@@ -492,11 +574,19 @@ def make_task(cfg: TokenizerStageConfig, train: Clips) -> loop.Task:
   progress = ("loss",) + loss_terms + tuple(f"codes/{name}_active" for name in books)
   assets = {"stage": cfg.name, "tokenizer_config": config_lib.to_dict(cfg.model),
             "stage_config": config_lib.to_dict(cfg)}
-  def init_batch():  # a draw of its own (seed offset), not the first train batch
-    return train.train_batch(0, cfg.codebook.init_pairs, cfg.loop.seed + 7919)
+  def init_batch():
+    inputs = {}
+    if cfg.codebook.init == "data":  # a draw of its own (seed offset), not the first train batch
+      inputs["codes"] = train.train_batch(0, cfg.codebook.init_pairs, cfg.loop.seed + 7919)
+    if lpips_params is not None:
+      inputs["lpips"] = lpips_params
+    return inputs
 
-  return loop.Task(init=init, init_batch=init_batch if cfg.codebook.init == "data" else None, loss=loss_fn,
+  needs_inputs = cfg.codebook.init == "data" or lpips_params is not None
+  return loop.Task(init=init, init_batch=init_batch if needs_inputs else None, loss=loss_fn,
                    batch=lambda step: train.train_batch(step, cfg.loop.batch_size, cfg.loop.seed),
+                   local_batch=lambda step, rows: train.train_batch(step, cfg.loop.batch_size, cfg.loop.seed,
+                                                                    rows),
                    post_update=post_update, summarize=summarize, loss_terms=loss_terms,
                    progress_keys=progress, assets=assets)
 
@@ -521,11 +611,17 @@ OUTPUTS = ("summary.json", "figures")
 
 
 def main(config: TokenizerStageConfig, workdir: str, *, overwrite: bool = False,
-         compare: tuple[str, ...] = ()) -> dict[str, Any]:
-  """Train (or resume) in ``workdir``, evaluate on val, write summary.json and figures; return the summary."""
+         compare: tuple[str, ...] = (), mesh: Any = None) -> dict[str, Any]:
+  """Train (or resume) in ``workdir``, evaluate on val, write summary.json and figures; return the summary.
+
+  ``mesh``: the training device mesh (``train.sharding.make_mesh``; default every device on data).
+  """
   from dynvla_jax.stages import tokenizer_eval  # matplotlib is only needed here
 
   t_start = time.perf_counter()
+  config = resolve_perceptual(config)  # LPIPS without weights -> SSIM, one warning line
+  # Read the LPIPS weights before the (slow) data: a bad file fails at once.
+  lpips_params = lpips_lib.load(config.loss.lpips_weights) if config.loss.perceptual_kind == "lpips" else None
   loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS)
   w = config.world_config()
   cache = config.data.cache_dir or os.path.join(workdir, "data")
@@ -533,7 +629,7 @@ def main(config: TokenizerStageConfig, workdir: str, *, overwrite: bool = False,
   val = load_clips(config, "val", config.data.val_size or w.num_val, cache)
   t_data = time.perf_counter() - t_start
 
-  result = loop.train(make_task(config, train), config.optim, config.loop, workdir)
+  result = loop.train(make_task(config, train, lpips_params), config.optim, config.loop, workdir, mesh=mesh)
   t_train = time.perf_counter() - t_start - t_data
 
   tok, params = load(workdir)
@@ -543,7 +639,7 @@ def main(config: TokenizerStageConfig, workdir: str, *, overwrite: bool = False,
            and np.isfinite(r["steps_per_sec"])]
   summary["training"] = {
       "steps": config.loop.steps, "resumed_from": result.start_step, "num_traces": result.num_traces,
-      "first_step_seconds": result.first_step_seconds,
+      "first_step_seconds": result.first_step_seconds, "perceptual": config.loss.perceptual_kind,
       "steps_per_sec": float(np.median(rates)) if rates else None,
       "final_loss": rows[-1]["loss"] if rows else None,
       "data_seconds": t_data, "train_seconds": t_train, "train_clips": len(train), "val_clips": len(val),

@@ -2,7 +2,7 @@
 
 ``config``       frozen config dataclasses (OptimConfig, LoopConfig), presets, key=value overrides, CLI.
 ``optimizer``    AdamW + warm-up/cosine + clipping, weight-decay and freeze masks by parameter path.
-``sharding``     the device mesh and every sharding (single device now; the hook for a Mesh later).
+``sharding``     the (data, fsdp) device mesh, the parameter rule table, batch placement, multi-host set-up.
 ``state``        TrainState, abstract init under jit, the pure train step.
 ``checkpoints``  Orbax CheckpointManager (train_state / params / assets) and the validated params loader.
 ``metrics``      metrics.jsonl writer, interval reduction, non-finite checks.

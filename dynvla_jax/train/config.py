@@ -279,14 +279,18 @@ class CliArgs:
   workdir: str
   overwrite: bool
   extra: dict[str, Any]
+  mesh: Any = None  # the jax.sharding.Mesh of --mesh (None: the stages' default, every device on data)
 
 
 def parse_cli(argv: Sequence[str] | None, presets: Presets, *, description: str = "",
               add_arguments: Callable[[argparse.ArgumentParser], None] | None = None) -> CliArgs:
-  """``--preset P --workdir DIR [--steps N] [--seed S] [--overwrite] [key=value ...]`` -> CliArgs.
+  """``--preset P --workdir DIR [--steps N] [--seed S] [--overwrite] [--mesh data=4,fsdp=2] [key=value ...]``.
 
   ``--steps`` and ``--seed`` are shorthands for ``loop.steps=`` and ``loop.seed=``; ``add_arguments``
-  lets a stage add its own options (they come back in ``CliArgs.extra``).
+  lets a stage add its own options (they come back in ``CliArgs.extra``). ``--mesh`` is a run option,
+  not a config field (a run saved on one mesh resumes on another): with several hosts
+  ``jax.distributed`` is initialised first from the environment (``train.sharding``), then the mesh is
+  built over every device and returned in ``CliArgs.mesh``.
   """
   parser = argparse.ArgumentParser(description=description)
   parser.add_argument("--preset", default=presets.names[0], help=f"one of {presets.names}")
@@ -294,6 +298,8 @@ def parse_cli(argv: Sequence[str] | None, presets: Presets, *, description: str 
   parser.add_argument("--steps", type=int, default=None, help="total train steps (loop.steps)")
   parser.add_argument("--seed", type=int, default=None, help="loop.seed")
   parser.add_argument("--overwrite", action="store_true", help="delete the workdir's run and start afresh")
+  parser.add_argument("--mesh", default=None,
+                      help="device mesh, e.g. data=4,fsdp=2 (default: every device on data; see train.sharding)")
   parser.add_argument("overrides", nargs="*", help="config overrides key=value (dotted or leaf names)")
   if add_arguments is not None:
     add_arguments(parser)
@@ -304,6 +310,12 @@ def parse_cli(argv: Sequence[str] | None, presets: Presets, *, description: str 
   if args.seed is not None:
     overrides["loop.seed"] = args.seed
   cfg = presets.get(args.preset, **overrides)
-  known = {"preset", "workdir", "steps", "seed", "overwrite", "overrides"}
+  known = {"preset", "workdir", "steps", "seed", "overwrite", "overrides", "mesh"}
   extra = {k: v for k, v in vars(args).items() if k not in known}
-  return CliArgs(config=cfg, preset=args.preset, workdir=args.workdir, overwrite=args.overwrite, extra=extra)
+  from dynvla_jax.train import sharding  # local import: sharding -> optimizer -> this module
+
+  sharding.parse_mesh_spec(args.mesh)  # a malformed spec fails before any device is touched
+  sharding.initialize_distributed()
+  mesh = sharding.make_mesh(args.mesh)
+  return CliArgs(config=cfg, preset=args.preset, workdir=args.workdir, overwrite=args.overwrite, extra=extra,
+                 mesh=mesh)

@@ -60,6 +60,19 @@ class Task:
   # Optional replacement of the standard step: (tx, lr_schedule) -> pure (state, batch, rng) -> (state,
   # metrics), e.g. RFT's rollout + inner updates. ``loss`` / ``post_update`` are then unused by the loop.
   train_step: Callable[[Any, Any], Callable] | None = None
+  # Optional (step, rows) -> rows ``rows`` (a slice) of ``batch(step)``, built without the others: what
+  # one process of a multi-host run loads (``sharding.process_rows``). Default: ``batch(step)[rows]``.
+  local_batch: Callable[[int, slice], Any] | None = None
+
+
+class _NoWriter:
+  """The metrics writer of processes other than 0 (one process writes the shared workdir's files)."""
+
+  def write(self, step: int, row: dict[str, Any]) -> None:
+    del step, row
+
+  def close(self) -> None:
+    pass
 
 
 @dataclasses.dataclass
@@ -81,13 +94,16 @@ def prepare_workdir(workdir: str, config: Any | None, *, overwrite: bool = False
   """
   ck_dir = os.path.join(workdir, checkpoints.CHECKPOINT_DIR)
   cfg_path = os.path.join(workdir, "config.json")
-  if overwrite:
+  main = sharding.is_main_process()  # with several hosts, process 0 alone changes the shared workdir
+  if overwrite and main:
     for rel in (checkpoints.CHECKPOINT_DIR, metrics_lib.METRICS_FILE, "config.json") + tuple(outputs):
       path = os.path.join(workdir, rel)
       if os.path.isdir(path):
         shutil.rmtree(path)
       elif os.path.exists(path):
         os.remove(path)
+  if overwrite:
+    sharding.barrier("prepare_workdir/overwrite")  # nobody reads the old run while process 0 deletes it
   exists = os.path.isdir(ck_dir) and any(d.isdigit() for d in os.listdir(ck_dir))
   if exists and config is not None and os.path.exists(cfg_path):
     old = config_lib.load(type(config), workdir)
@@ -95,8 +111,9 @@ def prepare_workdir(workdir: str, config: Any | None, *, overwrite: bool = False
     if changed:
       raise ValueError(f"{workdir} holds a run with a different config {changed} (saved, new); pass "
                        f"--overwrite to start afresh or use another --workdir")
-  if config is not None:
+  if config is not None and main:
     config_lib.save(config, workdir)
+  sharding.barrier("prepare_workdir")
   return exists
 
 
@@ -105,15 +122,21 @@ def train(task: Task, optim: config_lib.OptimConfig, loop: config_lib.LoopConfig
   """Train ``task`` up to ``loop.steps`` in ``workdir``, resuming from its latest checkpoint.
 
   Call ``prepare_workdir`` first (stages do, to save their config). Raises ``NonFiniteLossError``.
+  ``mesh`` (default: every device on ``data``) places the state by ``sharding.PARAM_RULES`` and splits
+  each batch over its data-parallel axes; each process builds only its rows of a batch
+  (``Task.local_batch``) and process 0 alone writes ``metrics.jsonl``.
   """
   mesh = mesh or sharding.make_mesh()
+  own_rows = sharding.process_rows(mesh, loop.batch_size)  # ValueError if the mesh does not divide the batch
   seed_key = jax.random.key(loop.seed)
   init_key, step_key = jax.random.fold_in(seed_key, 0), jax.random.fold_in(seed_key, 1)
   tx = optimizer.make(optim, loop.steps)
   lr = optimizer.schedule(optim, loop.steps)
   ckpt = checkpoints.Checkpointer(workdir, keep=loop.keep_checkpoints, async_save=loop.async_checkpoints)
   start = ckpt.latest_step() or 0
-  init_args = () if task.init_batch is None else (sharding.shard_batch(task.init_batch(), mesh),)
+  # Init arguments (a data batch, an earlier stage's weights) are replicated: init runs once, and a
+  # replicated input needs no divisibility by the mesh.
+  init_args = () if task.init_batch is None else (sharding.put_replicated(task.init_batch(), mesh),)
   state, state_shardings = state_lib.init_train_state(task.init, tx, init_key, mesh, *init_args,
                                                       materialize=not start)
   if start:
@@ -132,7 +155,18 @@ def train(task: Task, optim: config_lib.OptimConfig, loop: config_lib.LoopConfig
     return raw_step(*args)
 
   step_fn = state_lib.jit_train_step(counted_step, state_shardings, mesh)
-  writer = metrics_lib.MetricsWriter(workdir, resume_step=start, tensorboard=loop.tensorboard)
+  if sharding.is_main_process():
+    writer = metrics_lib.MetricsWriter(workdir, resume_step=start, tensorboard=loop.tensorboard)
+  else:
+    writer = _NoWriter()
+
+  def host_batch(s: int) -> Any:
+    if own_rows == slice(0, loop.batch_size):
+      return task.batch(s)
+    if task.local_batch is not None:
+      return task.local_batch(s, own_rows)
+    return jax.tree.map(lambda x: x[own_rows] if np.ndim(x) else x, task.batch(s))
+
   rows: list[dict[str, Any]] = []
   pending: list[tuple[int, dict[str, Any]]] = []
   bar = tqdm(total=loop.steps, initial=start, disable=not loop.progress, dynamic_ncols=True,
@@ -165,7 +199,7 @@ def train(task: Task, optim: config_lib.OptimConfig, loop: config_lib.LoopConfig
 
   try:
     for s in range(start, loop.steps):
-      batch = sharding.shard_batch(task.batch(s), mesh)
+      batch = sharding.shard_batch(host_batch(s), mesh)
       t0 = time.perf_counter()
       state, m = step_fn(state, batch, step_key)
       if first_step_seconds is None:

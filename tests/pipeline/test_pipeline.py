@@ -167,3 +167,26 @@ def test_policy_and_baseline_inputs_are_checked(tmp_path):
   (tmp_path / "summary.json").write_text(json.dumps({"method": "sft_none"}))
   with pytest.raises(ValueError, match="expected method 'ego_status_mlp'"):
     evaluate.ego_mlp_row(str(tmp_path))
+
+
+def test_ablation_studies_rows_and_tables(tmp_path):
+  from dynvla_jax.stages import ablate
+  assert [r.label["K"] for r in ablate.runs("horizon")] == [0, 1, 2, 3, 4]
+  assert [(r.label["N_ego"], r.label["N_env"]) for r in ablate.runs("tokens")] == [
+      (4, 4), (2, 6), (6, 2), (2, 2), (8, 8)]
+  assert [r.cot for r in ablate.runs("cot")] == ["none", "meta", "bev", "dynamics"]
+  assert ablate.runs("tokenizer")[0].tokenizer_overrides == {"model.decouple": False}
+  with pytest.raises(ValueError, match="--study"):
+    ablate.runs("depth")
+  # A study never trains into the pipeline's own directories when overrides are in play.
+  ctx = pipeline.Context("tiny", str(tmp_path), pipeline.parse_overrides(["sft.loop.steps=3"]))
+  path, cfg = ablate.sft_dir(ctx, ablate.runs("horizon")[2])
+  assert path == str(tmp_path / "ablations" / "sft" / "sft_dynamics") and cfg.loop.steps == 3
+  plain = pipeline.Context("tiny", str(tmp_path), {})
+  assert ablate.sft_dir(plain, ablate.runs("horizon")[2])[0] == str(tmp_path / "sft_dynamics")
+  rows = [{**_row("sft_none", 0.74), "label": {"CoT": "none"}, "cot_tokens": 0, "validity": 0.9,
+           "latency_ms_batch1": 6.5},
+          {**_row("sft_dynamics", 0.766), "label": {"CoT": "Dynamics CoT"}, "cot_tokens": 16, "validity": 0.89,
+           "latency_ms_batch1": 15.0}]
+  text = ablate.study_table("cot", rows)
+  assert "| Dynamics CoT | 16 | 15.0 | 90.0 | 95.0 | 85.0 | 100.0 | 70.0 | 76.6 | 89.0 |" in text
