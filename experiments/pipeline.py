@@ -26,9 +26,13 @@ def main(argv=None) -> int:
   ap.add_argument("--workdir", required=True)
   ap.add_argument("--stages", nargs="+", default=None, choices=pipeline.STAGE_NAMES,
                   help="run only these stages (default: all, in order)")
+  ap.add_argument("--mesh", default="", help="device mesh of the training stages, e.g. data=4,fsdp=2")
   ap.add_argument("overrides", nargs="*", help="stage.key=value, e.g. tokenizer.loop.steps=400")
   args = ap.parse_args(argv)
-  summary = pipeline.run(args.preset, args.workdir, overrides=args.overrides, stages=args.stages)
+  from dynvla_jax.train import sharding
+  sharding.initialize_distributed()  # several hosts: from the DYNVLA_* variables (README, Scaling)
+  summary = pipeline.run(args.preset, args.workdir, overrides=args.overrides, stages=args.stages,
+                         mesh=args.mesh)
   if summary.get("pdms"):
     print(json.dumps({"pdms": summary["pdms"], "findings": summary.get("findings", [])}, indent=1))
   return 0

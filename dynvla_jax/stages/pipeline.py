@@ -70,6 +70,7 @@ class Context:
   preset: str
   workdir: str
   overrides: Mapping[str, Mapping[str, str]]  # {group: {key: value}}
+  mesh: str = ""  # --mesh of the training stages ("" = every device on data)
 
   def path(self, *parts: str) -> str:
     return os.path.join(self.workdir, *parts)
@@ -77,6 +78,10 @@ class Context:
   @property
   def world_cache(self) -> str:
     return self.path("cache", "world")
+
+  def device_mesh(self):
+    from dynvla_jax.train import sharding
+    return sharding.make_mesh(self.mesh or None)
 
   def over(self, *groups: str) -> dict[str, str]:
     out: dict[str, str] = {}
@@ -145,7 +150,7 @@ def _world(ctx: Context) -> dict[str, Any]:
 
 def _tokenizer(ctx: Context) -> dict[str, Any]:
   from dynvla_jax.stages import tokenizer
-  s = tokenizer.main(tokenizer_config(ctx), ctx.path("tokenizer"))
+  s = tokenizer.main(tokenizer_config(ctx), ctx.path("tokenizer"), mesh=ctx.device_mesh())
   return {k: s[k] for k in ("image", "bev", "codes") if k in s}
 
 
@@ -175,7 +180,7 @@ def _tokens(ctx: Context) -> dict[str, Any]:
 def _sft(cot: str) -> Callable[[Context], dict[str, Any]]:
   def run(ctx: Context) -> dict[str, Any]:
     from dynvla_jax.stages import sft
-    s = sft.main(sft_config(ctx, cot), ctx.path(f"sft_{cot}"))
+    s = sft.main(sft_config(ctx, cot), ctx.path(f"sft_{cot}"), mesh=ctx.device_mesh())
     return {"pdms": s["overall"]["pdms"], "validity": s["validity"], "format_validity": s["format_validity"]}
   return run
 
@@ -183,14 +188,14 @@ def _sft(cot: str) -> Callable[[Context], dict[str, Any]]:
 def _rft(cot: str) -> Callable[[Context], dict[str, Any]]:
   def run(ctx: Context) -> dict[str, Any]:
     from dynvla_jax.stages import rft
-    s = rft.main(rft_config(ctx, cot), ctx.path(f"rft_{cot}"))
+    s = rft.main(rft_config(ctx, cot), ctx.path(f"rft_{cot}"), mesh=ctx.device_mesh())
     return {"pdms": s["overall"]["pdms"], "sft_pdms": s["sft"]["overall"]["pdms"], "validity": s["validity"]}
   return run
 
 
 def _ego_mlp(ctx: Context) -> dict[str, Any]:
   from dynvla_jax.stages import ego_mlp
-  s = ego_mlp.main(ego_mlp_config(ctx), ctx.path("ego_mlp"))
+  s = ego_mlp.main(ego_mlp_config(ctx), ctx.path("ego_mlp"), mesh=ctx.device_mesh())
   return {"pdms": s["overall"]["pdms"]}
 
 
@@ -311,7 +316,7 @@ def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, 
 
 # Runner ---------------------------------------------------------------------------------------------
 def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Sequence[str] | None = None,
-        log: Callable[[str], None] | None = None) -> dict[str, Any]:
+        log: Callable[[str], None] | None = None, mesh: str = "") -> dict[str, Any]:
   """Run (or resume) the pipeline in ``workdir``; returns the final ``summary.json`` content.
 
   Args:
@@ -320,6 +325,8 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
     overrides: ``stage.key=value`` strings (see the module doc).
     stages: run only these (by name, in pipeline order); the default is all of them.
     log: where the progress lines go (default: stderr, through tqdm so bars are not broken).
+    mesh: the training stages' device mesh (``--mesh data=4,fsdp=2``; the mesh is not part of any
+      stage's config, so a run may resume on another mesh).
   """
   if preset not in PRESETS:
     raise ValueError(f"--preset: expected one of {PRESETS}, got {preset!r}")
@@ -333,8 +340,11 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
     def log(line: str) -> None:
       tqdm.write(line, file=sys.stderr)
 
+  if mesh:
+    from dynvla_jax.train import sharding
+    sharding.parse_mesh_spec(mesh)  # a malformed spec fails before any stage runs
   workdir = os.path.abspath(workdir)  # stage configs record absolute paths: they resume from any cwd
-  ctx = Context(preset=preset, workdir=workdir, overrides=parse_overrides(overrides))
+  ctx = Context(preset=preset, workdir=workdir, overrides=parse_overrides(overrides), mesh=mesh)
   os.makedirs(workdir, exist_ok=True)
   state = read_state(workdir)
   if state.get("preset", preset) != preset:
