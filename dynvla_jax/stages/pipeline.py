@@ -10,6 +10,7 @@
     ego_mlp/        the NAVSIM ego-status MLP baseline
     rft_none/       GRPO on sft_none                          rft_dynamics/   GRPO on sft_dynamics (DynVLA)
     evaluation/     every trained row and the baselines on the test split (table.md, figures)
+    closed_loop/    Bench2Drive-style closed loop: DynVLA, the expert and constant velocity on held-out routes
     report.md       the paper's tables for this run, with figures/ beside it; summary.json
 
 State lives in ``workdir/pipeline.json``: a finished stage is skipped on a rerun (unless its config
@@ -47,9 +48,11 @@ GROUPS: tuple[str, ...] = ("tokenizer", "sft", "sft_none", "sft_dynamics", "ego_
 # Measured wall time of each stage on the 2-core CPU machine (seconds), for the time estimate.
 EXPECTED_SECONDS: dict[str, dict[str, float]] = {
     "tiny": {"world": 10, "tokenizer": 25, "fast": 3, "tokens": 5, "sft_none": 25, "sft_dynamics": 30,
-             "ego_mlp": 10, "rft_none": 25, "rft_dynamics": 30, "evaluation": 25, "report": 5},
+             "ego_mlp": 10, "rft_none": 25, "rft_dynamics": 30, "evaluation": 25, "closed_loop": 75,
+             "report": 5},
     "small": {"world": 40, "tokenizer": 470, "fast": 15, "tokens": 60, "sft_none": 340, "sft_dynamics": 400,
-              "ego_mlp": 60, "rft_none": 165, "rft_dynamics": 225, "evaluation": 60, "report": 10},
+              "ego_mlp": 60, "rft_none": 165, "rft_dynamics": 225, "evaluation": 60, "closed_loop": 240,
+              "report": 10},
 }
 
 
@@ -224,6 +227,16 @@ def _evaluation(ctx: Context) -> dict[str, Any]:
   return {"pdms": summary["pdms"]}
 
 
+def _closed_loop(ctx: Context) -> dict[str, Any]:
+  """Bench2Drive-style closed loop: DynVLA (Dynamics CoT + RFT) beside the expert and constant velocity."""
+  from dynvla_jax import closed_loop
+  from dynvla_jax.stages import evaluate
+  s = closed_loop.run(closed_loop.get_config(ctx.preset), ctx.path("closed_loop"), policy=ctx.path("rft_dynamics"),
+                      policy_name=evaluate.row_name("rft_dynamics"))
+  return {name: {"driving_score": r["driving_score"], "success_rate": r["success_rate"]}
+          for name, r in s["rows"].items()}
+
+
 def _report(ctx: Context) -> dict[str, Any]:
   from dynvla_jax.stages import report
   path = report.write(ctx.workdir, read_state(ctx.workdir))
@@ -245,6 +258,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("rft_dynamics", "GRPO on SFT with Dynamics CoT (stage 3)", _rft("dynamics"),
           lambda c: [rft_config(c, "dynamics"), sft_config(c, "dynamics"), tokenizer_config(c)]),
     Stage("evaluation", "evaluation on the test split", _evaluation, None),
+    Stage("closed_loop", "closed-loop driving (Bench2Drive-style)", _closed_loop, None),
     Stage("report", "report", _report, None),
 )
 STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)

@@ -146,8 +146,9 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
     if figs[key]:
       lines += [f"![{caption}]({figs[key]})", ""]
   closed = _load(os.path.join(workdir, "closed_loop", "summary.json"))
-  if closed and closed.get("table"):
-    lines += ["## Closed loop (Bench2Drive-style)", "", closed["table"], ""]
+  if closed and closed.get("rows"):
+    from dynvla_jax import closed_loop
+    lines += ["## Closed loop (Bench2Drive-style, `closed_loop/`)", "", closed_loop.table_markdown(closed), ""]
   studies = [(name, _load(os.path.join(workdir, "ablations", f"{name}.json"))) for name in
              ("horizon", "tokens", "tokenizer", "cot")]
   studies = [(name, st) for name, st in studies if st]
@@ -182,8 +183,9 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
              "tokenizer": {k: tok[k] for k in ("image", "bev", "codes") if k in tok},
              "stage_seconds": {k: v.get("seconds") for k, v in state.get("stages", {}).items()},
              "total_seconds": total, "figures": {k: v for k, v in figs.items() if v}}
-  if closed:
-    summary["closed_loop"] = {k: v for k, v in closed.items() if k != "table"}
+  if closed and closed.get("rows"):
+    summary["closed_loop"] = {name: {k: r[k] for k in ("driving_score", "success_rate", "abilities") if k in r}
+                              for name, r in closed["rows"].items()}
   tmp = os.path.join(workdir, "summary.json.tmp")
   with open(tmp, "w") as f:
     json.dump(summary, f, indent=2)

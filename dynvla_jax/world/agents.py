@@ -79,7 +79,8 @@ def _smoothstep(x: jax.Array) -> jax.Array:
 
 
 def simulate(plan: AgentPlan, road: roads.RoadMap, stop_s: jax.Array, light: jax.Array, t0: float,
-             dt: float, steps: int, ego: tuple[jax.Array, jax.Array] | None = None) -> AgentLog:
+             dt: float, steps: int, ego: tuple[jax.Array, jax.Array] | None = None,
+             init: tuple[jax.Array, jax.Array] | None = None, return_frenet: bool = False):
   """Roll the agents forward.
 
   With ``ego`` = (box centre [steps, 2], velocity [steps, 2]) of an already planned ego, vehicles also
@@ -94,6 +95,12 @@ def simulate(plan: AgentPlan, road: roads.RoadMap, stop_s: jax.Array, light: jax
     t0: time of step 0 relative to t (negative: the history).
     dt: step length.
     steps: number of states to produce.
+    init: optional (arc length [A], speed [A]) at step 0 instead of the plan's (s0, v0): lets a
+      closed-loop simulator continue the agents from their current state.
+    return_frenet: also return (arc length, speed), each [steps, A], of every state.
+
+  Returns:
+    The ``AgentLog``, or (log, (s, v)) with ``return_frenet``.
   """
   lane_w = road.lane_width[plan.road]
   times = t0 + dt * jnp.arange(steps, dtype=jnp.float32)
@@ -175,7 +182,8 @@ def simulate(plan: AgentPlan, road: roads.RoadMap, stop_s: jax.Array, light: jax
     out = (s, v, d, ddot, acc, t)
     return (s_new, v_new), out
 
-  init = (plan.s0, jnp.where(plan.moving, plan.v0, 0.0))
+  if init is None:
+    init = (plan.s0, jnp.where(plan.moving, plan.v0, 0.0))
   _, (s, v, d, ddot, acc, t) = jax.lax.scan(step, init, (times, light, (ego_s, ego_d, ego_v)))
   t = t[:, None]
 
@@ -205,6 +213,7 @@ def simulate(plan: AgentPlan, road: roads.RoadMap, stop_s: jax.Array, light: jax
   signal = jnp.where(plan.hazard, 3, signal).astype(jnp.int32)
   valid = jnp.broadcast_to(plan.valid, s.shape)
   far = ~valid
-  return AgentLog(x=jnp.where(far, _FAR, xyh[..., 0]), y=jnp.where(far, _FAR, xyh[..., 1]),
-                  heading=heading, vx=jnp.where(far, 0.0, vx), vy=jnp.where(far, 0.0, vy),
-                  brake=brake & valid, signal=jnp.where(valid, signal, 0), valid=valid)
+  log = AgentLog(x=jnp.where(far, _FAR, xyh[..., 0]), y=jnp.where(far, _FAR, xyh[..., 1]),
+                 heading=heading, vx=jnp.where(far, 0.0, vx), vy=jnp.where(far, 0.0, vy),
+                 brake=brake & valid, signal=jnp.where(valid, signal, 0), valid=valid)
+  return (log, (s, v)) if return_frenet else log

@@ -103,8 +103,13 @@ def _window(x: jax.Array, k0: int, n: int) -> jax.Array:
 
 
 def _rollout(route, profiles, proj, valid, light, stop_u, offset, lc_length, v_des, u0, v0, a0, k0: int,
-             n: int):
+             n: int, offset0=None, lc_start=None):
   """IDM along the route with a lateral offset profile, from state (u0, v0, a0) at step k0.
+
+  The lateral offset moves smoothly from 0 (on the route) to ``offset`` over ``lc_length`` metres from
+  u0. A closed-loop planner, whose car need not be on the route, may start the move from another
+  offset (``offset0``) and at another arc length (``lc_start``, e.g. where a lane change it is still
+  carrying out began). None, the default, is the open-loop case (traced exactly as before).
 
   The agents each step reads (now and LOOKAHEAD_STEPS ahead) are sliced before the scan, so the
   loop body does no dynamic indexing into the log.
@@ -116,8 +121,12 @@ def _rollout(route, profiles, proj, valid, light, stop_u, offset, lc_length, v_d
         _window(v_a, k0, n), _window(valid, k0, n), v_a[jnp.minimum(jnp.arange(n + 1) + k0, last)],
         light[jnp.minimum(jnp.arange(n + 1) + k0, last)])
 
+  start = u0 if lc_start is None else lc_start
+
   def lateral(u):
-    return offset * _smoothstep((u - u0) / lc_length)
+    if offset0 is None:
+      return offset * _smoothstep((u - start) / lc_length)
+    return offset0 + (offset - offset0) * _smoothstep((u - start) / lc_length)
 
   def step(carry, x):
     u, v, a = carry
@@ -152,8 +161,8 @@ def _rollout(route, profiles, proj, valid, light, stop_u, offset, lc_length, v_d
   o = lateral(u)
   pose = route_lib.pose_at(route, u, o)
   # Heading of the offset path: the route's heading plus the slope of the offset.
-  x = jnp.clip((u - u0) / lc_length, 0, 1)
-  slope = offset * 6.0 * x * (1 - x) / lc_length
+  x = jnp.clip((u - start) / lc_length, 0, 1)
+  slope = (offset if offset0 is None else offset - offset0) * 6.0 * x * (1 - x) / lc_length
   heading = roads.wrap_angle(pose[:, 2] + jnp.arctan(slope))
   return u, v, a, jnp.stack([pose[:, 0], pose[:, 1], heading], -1), o
 
