@@ -122,24 +122,26 @@ def _ensure_shared(ctx: pipeline.Context, log: Callable[[str], None]) -> None:
     pipeline._fast(ctx)
 
 
-def train_tokenizer(ctx: pipeline.Context, r: Run, log: Callable[[str], None]) -> dict[str, Any]:
-  from dynvla_jax.stages import tokenizer
-  path, cfg = tokenizer_dir(ctx, r)
+def _finished_or_train(path: str, cfg: Any, main: Callable[[Any, str], dict[str, Any]], what: str,
+                       log: Callable[[str], None]) -> dict[str, Any]:
+  """The run's summary if it finished with ``cfg``, else train it with the stage's ``main``."""
   done = _finished(path, cfg)
   if done is not None:
     return done
-  log(f"ablate: tokenizer {r.tokenizer or '(default)'} -> {path}")
-  return tokenizer.main(cfg, path)
+  log(f"ablate: {what} -> {path}")
+  return main(cfg, path)
+
+
+def train_tokenizer(ctx: pipeline.Context, r: Run, log: Callable[[str], None]) -> dict[str, Any]:
+  from dynvla_jax.stages import tokenizer
+  path, cfg = tokenizer_dir(ctx, r)
+  return _finished_or_train(path, cfg, tokenizer.main, f"tokenizer {r.tokenizer or '(default)'}", log)
 
 
 def train_sft(ctx: pipeline.Context, r: Run, log: Callable[[str], None]) -> dict[str, Any]:
   from dynvla_jax.stages import sft
   path, cfg = sft_dir(ctx, r)
-  done = _finished(path, cfg)
-  if done is not None:
-    return done
-  log(f"ablate: SFT {r.name} -> {path}")
-  return sft.main(cfg, path)
+  return _finished_or_train(path, cfg, sft.main, f"SFT {r.name}", log)
 
 
 def _metric_cells(overall: Mapping[str, float]) -> list[str]:
