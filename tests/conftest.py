@@ -3,8 +3,23 @@
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite's programs run a few tiny steps each, so its time is mostly XLA compilation; LLVM's
+# optimisation passes are a large share of that. Off, the suite is about a fifth faster (measured on the
+# RFT and tokenizer stage tests: 229 s -> 178 s) and every comparison a test makes is still between
+# programs compiled with the same flags. A run that sets its own optimisation level keeps it.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 import pytest  # noqa: E402
+
+
+def pytest_collection_finish(session):
+  """Start the 8-device child processes as soon as collection is done, when their checks were collected:
+  they run beside the rest of the suite (which mostly keeps one core busy) instead of after it."""
+  for item in session.items:
+    if item.nodeid.startswith("tests/sharding/test_multi_device.py::test_on_eight_simulated_devices"):
+      item.module.start_children()
+      return
 
 
 @pytest.fixture(scope="session")

@@ -18,8 +18,6 @@ checkpoint of each stage's sharded state restores exactly onto another mesh. The
 """
 
 import dataclasses
-import os
-import pickle
 
 import jax
 import numpy as np
@@ -44,7 +42,6 @@ from tests.sharding import linear_task
 
 MESHES = ("data=8", "data=4,fsdp=2", "data=2,fsdp=4")
 RTOL = 1e-5
-SAMPLES_ENV = "DYNVLA_TEST_SAMPLES"  # a pickle of the tiny world's first 16 test samples (conftest tiny_batch)
 
 pytestmark = pytest.mark.skipif(jax.device_count() != 8, reason="needs 8 (simulated) devices: see the docstring")
 
@@ -98,10 +95,7 @@ def _restore_on_other_mesh(workdir: str, state: state_lib.TrainState, spec: str,
 
 @pytest.fixture(scope="module")
 def samples(tiny_world_cfg):
-  path = os.environ.get(SAMPLES_ENV)
-  if path:
-    with open(path, "rb") as f:
-      return pickle.load(f)
+  """The tiny world's first 16 test samples (conftest's ``tiny_batch``, generated in this process)."""
   from dynvla_jax.world import dataset
 
   return jax.device_get(dataset.generate(tiny_world_cfg, "test", 0, 16))

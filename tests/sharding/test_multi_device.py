@@ -4,8 +4,8 @@
 run in two child pytest processes (RFT alone, everything else in the other), started together so that
 both CPU cores compile at once. The children compile with LLVM optimisation off
 (``--xla_backend_optimization_level=0``): their programs run a few tiny steps, so the time is all
-compilation, and they compare meshes against one device inside the same process. The world samples
-come from this session's ``tiny_batch`` fixture (shared with the world tests) through a pickle. Each
+compilation, and they compare meshes against one device inside the same process. They start right
+after collection (``conftest.pytest_collection_finish``) and run beside the rest of the suite. Each
 test here reports one child test's outcome, with the child's output when it did not pass.
 
 ``test_two_processes_...`` is a multi-host run on one machine: two processes with 4 CPU devices each
@@ -14,13 +14,13 @@ test here reports one child test's outcome, with the child's output when it did 
 
 import json
 import os
-import pickle
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import xml.etree.ElementTree as ET
 
-import jax
 import numpy as np
 import pytest
 
@@ -30,7 +30,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 CHILD = os.path.join(HERE, "multi_device_checks.py")
 PROCESS = os.path.join(HERE, "multi_process_run.py")
-CHILD_FLAGS = "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0"
+CHILD_FLAGS = "--xla_force_host_platform_device_count=8"  # conftest already turns LLVM optimisation off
 # Child process -> pytest -k expression (RFT's rollout + PDM program takes as long as the rest together).
 GROUPS = {"rft": "test_rft", "others": "not test_rft"}
 CHECKS = ("test_tokenizer_meshes_match_one_device", "test_sft_meshes_match_one_device",
@@ -56,30 +56,39 @@ def _outcomes(xml_path: str) -> dict[str, tuple[str, str]]:
   return out
 
 
-@pytest.fixture(scope="module")
-def children(tmp_path_factory, tiny_batch):
-  """Run the child groups concurrently; -> ({test: (outcome, message)}, {group: output})."""
-  work = tmp_path_factory.mktemp("multi_device")
-  samples = str(work / "samples.pkl")
-  with open(samples, "wb") as f:
-    pickle.dump(jax.device_get(tiny_batch), f)
-  env = {**os.environ, "JAX_PLATFORMS": "cpu", "DYNVLA_TEST_SAMPLES": samples,
+_CHILDREN: dict[str, tuple[subprocess.Popen, str]] = {}  # group -> (process, junit XML path), once per session
+
+
+def start_children() -> None:
+  """Start the child groups (idempotent). ``conftest.pytest_collection_finish`` calls this right after
+  collection, so that the children compile beside the rest of the suite; each generates its own tiny
+  world samples (``multi_device_checks.samples``)."""
+  if _CHILDREN:
+    return
+  work = tempfile.mkdtemp(prefix="dynvla_multi_device_")
+  env = {**os.environ, "JAX_PLATFORMS": "cpu",
          "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + CHILD_FLAGS).strip()}
-  procs = {}
   for group, expr in GROUPS.items():
-    xml = str(work / f"{group}.xml")
+    xml = os.path.join(work, f"{group}.xml")
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k", expr, f"--junitxml={xml}",
-           "--basetemp", str(work / group), CHILD]
-    procs[group] = (subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True), xml)
+           "--basetemp", os.path.join(work, group), CHILD]
+    _CHILDREN[group] = (subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                                         stderr=subprocess.STDOUT, text=True), xml)
+
+
+@pytest.fixture(scope="module")
+def children():
+  """Wait for the child groups; -> ({test: (outcome, message)}, {group: output})."""
+  start_children()
   outcomes, logs = {}, {}
-  for group, (proc, xml) in procs.items():
+  for group, (proc, xml) in _CHILDREN.items():
     try:
       logs[group], _ = proc.communicate(timeout=TIMEOUT_S)
     except subprocess.TimeoutExpired:
       proc.kill()
       logs[group] = proc.communicate()[0] + f"\n(killed after {TIMEOUT_S} s)"
     outcomes.update(_outcomes(xml))
+  shutil.rmtree(os.path.dirname(next(iter(_CHILDREN.values()))[1]), ignore_errors=True)
   return outcomes, logs
 
 

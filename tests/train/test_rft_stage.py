@@ -80,12 +80,22 @@ def setup(sft_dir, ds):
   return planner, batch
 
 
-def test_equal_rewards_and_no_kl_give_zero_gradient(setup):
+@pytest.fixture(scope="module")
+def group_rollout(setup):
+  """One compiled GRPO rollout (G = 3 samples per context, reference = the policy) and its outputs for key 1;
+  the tests below share it (the rollout with its PDM scoring is the slowest program here to compile)."""
   planner, batch = setup
-  grpo = rft.GRPOConfig(group=3, beta=0.0)
+  grpo = rft.GRPOConfig(group=3)
   model = policy_lib.Policy(planner.config)
-  roll, _ = jax.jit(lambda p, b: rft.rollout(model, planner.vocab, planner.tables, grpo, p, p, b,
-                                             jax.random.key(0)))(planner.params, batch)
+  fn = jax.jit(lambda p, b, k: rft.rollout(model, planner.vocab, planner.tables, grpo, p, p, b, k))
+  roll, m = fn(planner.params, batch, jax.random.key(1))
+  return grpo, model, roll, m
+
+
+def test_equal_rewards_and_no_kl_give_zero_gradient(setup, group_rollout):
+  planner, batch = setup
+  grpo, model, roll, _ = group_rollout
+  grpo = dataclasses.replace(grpo, beta=0.0)
   adv, _ = rft.group_advantages(jnp.full((4, 3), 0.7), grpo.adv_eps)
   roll = {**roll, "adv": adv.reshape(-1)}
   grads = jax.grad(lambda p: rft.make_loss(model, grpo)(p, roll, batch)[0])(planner.params)
@@ -95,12 +105,9 @@ def test_equal_rewards_and_no_kl_give_zero_gradient(setup):
   assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(with_kl(planner.params))) < 1e-6
 
 
-def test_vmapped_rollouts_equal_looped_rollouts(setup):
+def test_vmapped_rollouts_equal_looped_rollouts(setup, group_rollout):
   planner, batch = setup
-  grpo = rft.GRPOConfig(group=3)
-  model = policy_lib.Policy(planner.config)
-  roll, m = jax.jit(lambda k: rft.rollout(model, planner.vocab, planner.tables, grpo, planner.params,
-                                          planner.params, batch, k))(jax.random.key(1))
+  grpo, model, roll, m = group_rollout
   keys = jax.random.split(jax.random.key(1), 3)
   tokens = np.asarray(roll["tokens"]).reshape(4, 3, -1)
   for g in range(3):

@@ -141,7 +141,8 @@ def test_generation_sharded_over_host_devices_matches(tiny_batch, tmp_path):
       "cfg = config.get_world_config('tiny', gen_batch=16, num_train=64, num_val=16, num_test=32)\n"
       "b = dataset.generate(cfg, 'test', 0, 16)\n"
       f"np.savez({str(out_path)!r}, images=b.images, bev=b.bev, trajectory=b.trajectory, box=b.scene.agent_box)\n")
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  env = dict(os.environ, JAX_PLATFORMS="cpu",  # the parent's XLA flags (its compile options) plus 2 devices
+             XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
   out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
   assert out.returncode == 0, out.stderr[-2000:]
   got = np.load(out_path)
