@@ -119,7 +119,7 @@ def _ensure_shared(ctx: pipeline.Context, log: Callable[[str], None]) -> None:
   from dynvla_jax.actions import fast
   if not os.path.exists(os.path.join(ctx.path("fast"), fast.META_FILE)):
     log("ablate: fitting the shared FAST tokenizer")
-    pipeline._fast(ctx)
+    pipeline.fit_fast(ctx)
 
 
 def _finished_or_train(path: str, cfg: Any, main: Callable[[Any, str], dict[str, Any]], what: str,

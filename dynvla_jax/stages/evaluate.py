@@ -225,14 +225,15 @@ def families_figure(rows: Sequence[Mapping[str, Any]], path: str, title: str = "
   plt.close(fig)
 
 
-def planning_figure(policy_dirs: Mapping[str, str], path: str, *, num_examples: int = 4,
-                    world_cache_dir: str = "") -> dict[str, Any]:
+def planning_figure(policy_dirs: Mapping[str, str], path: str, samples: Any, *, num_examples: int = 4
+                    ) -> dict[str, Any]:
   """The paper's "Dynamics CoT improves planning" figure for the given {label: policy workdir}.
 
   Rows are test scenes (one per family, up to ``num_examples``). Columns: O_t; for every policy with a
   Dynamics CoT, the future frame and BEV its tokenizer decodes from the policy's *predicted* first-step
   dynamics tokens; the true O_{t+1} and BEV_{t+1}; a top-down plot of every policy's plan against the
-  expert's. Returns the indices of the scenes drawn and their per-policy ADE.
+  expert's. ``samples`` are the test-split world samples the policies were scored on. Returns the indices
+  of the scenes drawn and their per-policy ADE.
   """
   import matplotlib
   matplotlib.use("Agg")
@@ -242,17 +243,14 @@ def planning_figure(policy_dirs: Mapping[str, str], path: str, *, num_examples: 
   from dynvla_jax.stages import tokenizer_eval
   from dynvla_jax.viz import world as viz
 
-  first = next(iter(policy_dirs.values()))
-  samples, data, _ = load_test_data(first, policy_kind(first), world_cache_dir=world_cache_dir)
   fam = np.asarray(samples.family)
   idx = np.asarray([int(np.flatnonzero(fam == f)[0]) for f in np.unique(fam)][:num_examples])
   sub = jax.tree.map(lambda x: np.asarray(x)[idx], samples)
+  obs = planner_lib.Observation.from_sample(sub)
   plans, futures = {}, {}
   for label, d in policy_dirs.items():
     assets = policy_kind(d)
     planner, _ = sft.load(d)
-    obs = planner_lib.Observation(images=data.images[idx], instruction=data.instruction[idx],
-                                  ego_state=data.ego_state[idx])
     p = planner.plan(obs)
     plans[label] = np.asarray(p.trajectory)
     tok_dir = assets["tokenizer"].get("tokenizer") if isinstance(assets.get("tokenizer"), dict) else None
@@ -264,7 +262,7 @@ def planning_figure(policy_dirs: Mapping[str, str], path: str, *, num_examples: 
       tokens = np.where(ok[:, None], tokens, low)
       obs_t = np.asarray(sub.images)[:, 1]
       bev_t = np.asarray(sub.bev)[:, 0]
-      img, bev = tokenizer_eval._decode(tok, params, obs_t, bev_t, tokens, len(idx))
+      img, bev = tokenizer_eval.decode_batched(tok, params, obs_t, bev_t, tokens, len(idx))
       futures[label] = (img, bev, ok)
   n_cols = 1 + 2 * len(futures) + 2 + 1
   fig, axes = plt.subplots(len(idx), n_cols, figsize=(2.3 * n_cols, 1.9 * len(idx)), squeeze=False)
@@ -276,8 +274,8 @@ def planning_figure(policy_dirs: Mapping[str, str], path: str, *, num_examples: 
       if not ok[i]:
         cells += [(f"{label}: malformed dynamics", None), (f"{label}: malformed dynamics", None)]
         continue
-      cells.append((f"{label}: predicted O_t+1", tokenizer_eval._rgb(img[i]) if img is not None else None))
-      cells.append((f"{label}: predicted BEV_t+1", tokenizer_eval._bev_rgb(bev[i]) if bev is not None else None))
+      cells.append((f"{label}: predicted O_t+1", tokenizer_eval.to_rgb(img[i]) if img is not None else None))
+      cells.append((f"{label}: predicted BEV_t+1", viz.bev_to_rgb(bev[i]) if bev is not None else None))
     cells.append(("GT O_t+1", np.asarray(sub.images)[i, 2]))
     cells.append(("GT BEV_t+1", viz.bev_to_rgb(np.asarray(sub.bev)[i, 1])))
     for j, (title, im) in enumerate(cells):
@@ -308,30 +306,45 @@ def main(preset: str, workdir: str, policies: Sequence[str], *, ego_mlp: str = "
   DIR/summary.json and DIR/figures/{families,planning}.png. Returns the summary."""
   if preset not in wconfig.PRESETS:
     raise ValueError(f"--preset: expected one of {wconfig.PRESETS}, got {preset!r}")
-  os.makedirs(os.path.join(workdir, "figures"), exist_ok=True)
   t0 = time.perf_counter()
   policy_rows = [evaluate_policy(p, num_test=num_test, world_cache_dir=world_cache_dir) for p in policies]
   for r in policy_rows:
     if r["world_preset"] != preset:
       raise ValueError(f"--policy {r['policy_dir']!r}: trained on world preset {r['world_preset']!r}, "
                        f"expected --preset {preset!r}")
+  planning = {r["name"]: r["policy_dir"] for r in policy_rows} if figures else {}
+  summary = write_evaluation(policy_rows, preset, workdir, ego_mlp=ego_mlp, num_test=num_test,
+                             world_cache_dir=world_cache_dir, figures=figures, planning=planning,
+                             seconds_from=t0)
+  return summary
+
+
+def write_evaluation(policy_rows: Sequence[Mapping[str, Any]], preset: str, workdir: str, *, ego_mlp: str = "",
+                     num_test: int = 0, world_cache_dir: str = "", figures: bool = True,
+                     planning: Mapping[str, str] | None = None, seconds_from: float | None = None
+                     ) -> dict[str, Any]:
+  """The evaluation's outputs from the policies' rows (decoded here by ``main``, or read back from their
+  stages' summaries by the pipeline): the baselines and the ego-status MLP on the same test scenes,
+  DIR/table.md, DIR/figures/families.png, DIR/figures/planning.png for the {label: policy workdir} of
+  ``planning`` and DIR/summary.json. Returns the summary."""
+  os.makedirs(os.path.join(workdir, "figures"), exist_ok=True)
   w = wconfig.get_world_config(preset)
   n = policy_rows[0]["count"] if policy_rows else (num_test or w.num_test)
   samples = dataset.WorldDataset(w, world_cache_dir or None).batch("test", 0, n)
   rows = baseline_rows(samples)
   if ego_mlp:
     rows.append(ego_mlp_row(ego_mlp, expected_count=n))
-  rows += policy_rows
+  rows += list(policy_rows)
   check_same_scenes(rows)
   summary = write_tables(rows, workdir, title=f"PDM Score on the synthetic navtest ({n} scenes, preset {preset})")
   if figures:
     families_figure(rows, os.path.join(workdir, "figures", "families.png"))
-    with_plans = {r["name"]: r["policy_dir"] for r in policy_rows}
-    if with_plans:
-      summary["planning_examples"] = planning_figure(with_plans, os.path.join(workdir, "figures", "planning.png"),
-                                                     world_cache_dir=world_cache_dir)
-  summary["seconds"] = time.perf_counter() - t0
-  _write_json(summary, os.path.join(workdir, "summary.json"))
+    if planning:
+      summary["planning_examples"] = planning_figure(planning, os.path.join(workdir, "figures", "planning.png"),
+                                                     samples)
+  if seconds_from is not None:
+    summary["seconds"] = time.perf_counter() - seconds_from
+  write_json(summary, os.path.join(workdir, "summary.json"))
   return summary
 
 
@@ -344,7 +357,8 @@ def write_tables(rows: Sequence[Mapping[str, Any]], workdir: str, title: str = "
           "pdms": {r["method"]: r["overall"]["pdms"] for r in rows}}
 
 
-def _write_json(obj: Any, path: str) -> None:
+def write_json(obj: Any, path: str) -> None:
+  """``obj`` as indented JSON (numpy / jax values as Python ones), written atomically."""
   tmp = path + ".tmp"
   with open(tmp, "w") as f:
     json.dump(obj, f, indent=2, default=_jsonable)

@@ -157,7 +157,8 @@ def _tokenizer(ctx: Context) -> dict[str, Any]:
   return {k: s[k] for k in ("image", "bev", "codes") if k in s}
 
 
-def _fast(ctx: Context) -> dict[str, Any]:
+def fit_fast(ctx: Context) -> dict[str, Any]:
+  """The shared FAST tokenizer at WORKDIR/fast (fitted on the train split once, then loaded)."""
   from dynvla_jax.actions import fast
   from dynvla_jax.stages import sft
   cfg = config_lib.override(sft_config(ctx, "dynamics"), {"data.fast_dir": ""})
@@ -208,22 +209,11 @@ POLICY_RUNS: tuple[str, ...] = ("sft_none", "sft_dynamics", "rft_none", "rft_dyn
 def _evaluation(ctx: Context) -> dict[str, Any]:
   """Rows of every trained policy (from their stage evaluations) and the baselines, on the same scenes."""
   from dynvla_jax.stages import evaluate
-  from dynvla_jax.world import dataset
-  out_dir = ctx.path("evaluation")
-  os.makedirs(os.path.join(out_dir, "figures"), exist_ok=True)
   policy_rows = [evaluate.row_from_summary(ctx.path(r)) for r in POLICY_RUNS]
-  n = policy_rows[0]["count"]
-  samples = dataset.WorldDataset(world_config(ctx), ctx.world_cache).batch("test", 0, n)
-  rows = evaluate.baseline_rows(samples) + [evaluate.ego_mlp_row(ctx.path("ego_mlp"), expected_count=n)]
-  rows += policy_rows
-  evaluate.check_same_scenes(rows)
-  summary = evaluate.write_tables(rows, out_dir, title=f"PDM Score on the synthetic navtest ({n} scenes, "
-                                                       f"preset {ctx.preset})")
-  evaluate.families_figure(rows, os.path.join(out_dir, "figures", "families.png"))
-  labels = {"w/o CoT": ctx.path("sft_none"), "Dynamics CoT": ctx.path("sft_dynamics")}
-  summary["planning_examples"] = evaluate.planning_figure(labels, os.path.join(out_dir, "figures", "planning.png"),
-                                                          world_cache_dir=ctx.world_cache)
-  evaluate._write_json(summary, os.path.join(out_dir, "summary.json"))
+  summary = evaluate.write_evaluation(
+      policy_rows, ctx.preset, ctx.path("evaluation"),
+      ego_mlp=ctx.path("ego_mlp"), world_cache_dir=ctx.world_cache,
+      planning={"w/o CoT": ctx.path("sft_none"), "Dynamics CoT": ctx.path("sft_dynamics")})
   return {"pdms": summary["pdms"]}
 
 
@@ -246,7 +236,7 @@ def _report(ctx: Context) -> dict[str, Any]:
 STAGES: tuple[Stage, ...] = (
     Stage("world", "world preview", _world, lambda c: world_config(c)),
     Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config),
-    Stage("fast", "FAST action tokenizer fit", _fast, lambda c: sft_config(c, "dynamics").fast),
+    Stage("fast", "FAST action tokenizer fit", fit_fast, lambda c: sft_config(c, "dynamics").fast),
     Stage("tokens", "dynamics-token caching", _tokens,
           lambda c: [sft_config(c, "none").data, sft_config(c, "dynamics").data, tokenizer_config(c)]),
     Stage("sft_none", "SFT w/o CoT (stage 2)", _sft("none"), lambda c: sft_config(c, "none")),

@@ -155,7 +155,7 @@ def evaluate(tok: dt.Tokenizer, params: Any, clips: Any, cfg: Any) -> dict[str, 
 
 
 # Figures ----------------------------------------------------------------------------------------------
-def _rgb(x: np.ndarray) -> np.ndarray:
+def to_rgb(x: np.ndarray) -> np.ndarray:
   """uint8 image or float [-1, 1] image -> uint8 RGB."""
   if x.dtype == np.uint8:
     return x
@@ -196,8 +196,10 @@ def _encode(tok: dt.Tokenizer, params: Any, obs_t: np.ndarray, obs_t1: np.ndarra
   return np.asarray(tok.encode(params, _pad(obs_t, size), _pad(obs_t1, size)))[:n]
 
 
-def _decode(tok: dt.Tokenizer, params: Any, obs_t: np.ndarray, bev_t: np.ndarray, tokens: np.ndarray,
-            size: int):
+def decode_batched(tok: dt.Tokenizer, params: Any, obs_t: np.ndarray, bev_t: np.ndarray, tokens: np.ndarray,
+                   size: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+  """Decode up to ``size`` rows padded to ``size`` (one compiled shape for every figure) -> (future image
+  float [-1, 1] [n, H, W, 3] or None, future BEV class map uint8 [n, h, w] or None, per enabled branch)."""
   n = len(obs_t)
   img, bev = tok.decode(params, _pad(obs_t, size), _pad(bev_t, size), _pad(tokens, size))
   img = None if img is None else np.asarray(jnp.clip(img, -1, 1))[:n]
@@ -211,12 +213,12 @@ def reconstruction_figure(tok: dt.Tokenizer, params: Any, clips: Any, path: str,
   j = np.ones_like(clip)
   b = clips.pairs(clip, j)
   tokens = _encode(tok, params, b.obs_t, b.obs_t1, batch_size)
-  img, bev = _decode(tok, params, b.obs_t, b.bev_t, tokens, batch_size)
+  img, bev = decode_batched(tok, params, b.obs_t, b.bev_t, tokens, batch_size)
   cells = []
   for i in range(rows):
     row = [(f"O_t (clip {clip[i]})", b.obs_t[i])]
     if img is not None:
-      row += [("decoded O_t+1", _rgb(img[i])), ("GT O_t+1", b.obs_t1[i])]
+      row += [("decoded O_t+1", to_rgb(img[i])), ("GT O_t+1", b.obs_t1[i])]
     row += [("BEV_t", _bev_rgb(b.bev_t[i]))]
     if bev is not None:
       row += [("decoded BEV_t+1", _bev_rgb(bev[i]))]
@@ -252,14 +254,14 @@ def transfer_figure(tok: dt.Tokenizer, params: Any, clips: Any, path: str, batch
       "B + env(A)": np.concatenate([tb[:, :e], ta[:, e:]], axis=1),
       "B + both(A)": ta,
   }
-  decoded = {k: _decode(tok, params, B.obs_t, B.bev_t, v, batch_size) for k, v in variants.items()}
+  decoded = {k: decode_batched(tok, params, B.obs_t, B.bev_t, v, batch_size) for k, v in variants.items()}
   cells = []
   for i, (a, b) in enumerate(pairs):
     ma, mb = clips.ego_motion[a, 1], clips.ego_motion[b, 1]
     head = [(f"A={a} O_t (dx {ma[0]:.1f} dyaw {ma[2]:.2f})", A.obs_t[i]), ("A GT O_t+1", A.obs_t1[i]),
             (f"B={b} O_t (dx {mb[0]:.1f} dyaw {mb[2]:.2f})", B.obs_t[i])]
     if c.image_branch:
-      cells.append(head + [(k, _rgb(img[i])) for k, (img, _) in decoded.items()])
+      cells.append(head + [(k, to_rgb(img[i])) for k, (img, _) in decoded.items()])
     if c.bev_branch:
       cells.append([("A BEV_t", _bev_rgb(A.bev_t[i])), ("A GT BEV_t+1", _bev_rgb(A.bev_t1[i])),
                     ("B BEV_t", _bev_rgb(B.bev_t[i]))]
