@@ -27,10 +27,14 @@ def main(argv=None) -> int:
   ap.add_argument("--num-samples", type=int, default=0, help="test scenes (default: the whole split)")
   ap.add_argument("--cache-dir", default="", help="the world's scene cache")
   ap.add_argument("--no-figures", action="store_true")
+  ap.add_argument("--fast-decoding", choices=("strict", "relaxed"), default=None,
+                  help="FAST ids of a wrong symbol count: invalid (strict) or cut / zero-padded (relaxed, "
+                       "openpi's pi0-FAST decoding); default: each policy's own eval.relaxed_fast")
   args = ap.parse_args(argv)
+  relaxed = None if args.fast_decoding is None else args.fast_decoding == "relaxed"
   summary = evaluate.main(args.preset, args.workdir, args.policy, ego_mlp=args.ego_mlp,
                           num_test=args.num_samples, world_cache_dir=args.cache_dir,
-                          figures=not args.no_figures)
+                          figures=not args.no_figures, relaxed_fast=relaxed)
   print(summary["table"])
   return 0
 

@@ -390,11 +390,14 @@ class FastTokenizer:
     traj, valid = self.decode_batch(arr[None])
     return traj[0], bool(valid[0])
 
-  def decode_batch(self, ids: Any, lengths: Any = None) -> tuple[np.ndarray, np.ndarray]:
+  def decode_batch(self, ids: Any, lengths: Any = None, relaxed: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Ids [B, L] (first ``lengths[b]`` of row b; all L if None) -> (float32 [B, 8, 3], valid bool [B]).
 
     Vectorized over the batch; never raises on bad ids (invalid rows get the fallback trajectory). A
-    malformed ``ids`` array (not 2-D, not integers) makes every row invalid.
+    malformed ``ids`` array (not 2-D, not integers) makes every row invalid. ``relaxed``: a row of in-range
+    ids holding more or fewer than 8 * D symbols is truncated / zero-padded to 8 * D and decoded (openpi's
+    and LeRobot's ``relaxed_decoding`` for pi0-FAST) instead of being invalid.
     """
     arr = _as_int_array(ids, ndim=2)
     if arr is None:
@@ -408,17 +411,21 @@ class FastTokenizer:
       if lens is None or lens.shape != (b,):
         return np.zeros((b, HORIZON, POSE_DIM), np.float32), np.zeros(b, bool)
       lens = np.clip(lens, 0, width)
+    n_sym = self.config.num_symbols
     used = np.arange(width)[None, :] < lens[:, None]
     in_range = (arr >= 0) & (arr < self.num_tokens)
     safe = np.where(used & in_range, arr, 0)
     tok_len = np.where(used & in_range, self._token_len[safe], 0)  # [B, L]
-    valid = (lens > 0) & ~np.any(used & ~in_range, axis=1) & (tok_len.sum(axis=1) == self.config.num_symbols)
+    valid = (lens > 0) & ~np.any(used & ~in_range, axis=1)
+    if not relaxed:
+      valid &= tok_len.sum(axis=1) == n_sym
     out = np.zeros((b, HORIZON, POSE_DIM), np.float32)
     if np.any(valid):
       sym = self._token_sym[safe[valid]]  # [b_valid, L, width]
       keep = np.arange(sym.shape[-1])[None, None, :] < tok_len[valid][..., None]
-      # Boolean indexing walks row-major, i.e. in sequence order; each valid row has exactly T * D.
-      ints = sym[keep].reshape(-1, self.config.num_symbols)
+      # Each row's symbols in sequence order, cut or zero-padded (coefficient 0) to T * D.
+      rows = [row[k][:n_sym] for row, k in zip(sym, keep)]
+      ints = np.stack([np.concatenate([r, np.full(n_sym - len(r), -self.min_int, r.dtype)]) for r in rows])
       out[valid] = self.dequantize(ints)
     finite = np.all(np.isfinite(out), axis=(1, 2))
     out[~finite] = 0.0

@@ -13,6 +13,11 @@ in [0, num_tokens), the used tokens hold exactly 8 * D symbols in total (any tok
 BPE or not), and the result is finite; an invalid row decodes to the all-zero fallback trajectory
 (``fast.fallback_trajectory``: stand still at the current pose).
 
+``relaxed=True`` is the decoding openpi and LeRobot use for pi0-FAST (their ``relaxed_decoding``): a
+row whose tokens hold more or fewer than 8 * D symbols is truncated, or padded with zero coefficients,
+to 8 * D instead of being invalid. FAST orders the coefficients low frequency first, so a short row
+only misses its highest-frequency terms. ``symbol_counts`` says which rows were exact.
+
 Only the representations whose heading is encoded (``delta``, the default, and ``absolute``) are
 supported: the ``_xy`` ones rebuild heading from the path with a sequential hold-the-last-direction
 scan (``fast.heading_from_path``) that is not ported; ``tables`` rejects them.
@@ -92,8 +97,9 @@ def tables(tokenizer: fast.FastTokenizer) -> FastDecodeTables:
   )
 
 
-def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """FAST ids -> trajectories, as ``fast.FastTokenizer.decode_batch(ids, lengths)``; jit / vmap safe.
+def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: bool = False
+           ) -> tuple[jax.Array, jax.Array]:
+  """FAST ids -> trajectories, as ``fast.FastTokenizer.decode_batch(ids, lengths, relaxed)``; jit / vmap safe.
 
   Args:
     t: the tokenizer's tables (``tables``).
@@ -101,11 +107,12 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array) -> tuple[jax
       hold anything (padding). Computed in int32: host (numpy) int64 values beyond the int32 range
       saturate (so they stay out of range, as in numpy), traced int64 ones (jax x64 mode) must fit.
     lengths: integer [B] ids used per row; clipped to [0, L].
+    relaxed: (static) truncate / zero-pad a row's symbols to ``num_symbols`` instead of rejecting it.
 
   Returns:
     (trajectory float32 [B, 8, 3] poses (x, y, heading) in the ego frame, valid bool [B]). An invalid
-    row (no ids, an id outside [0, num_tokens), not exactly ``num_symbols`` symbols, a non-finite
-    result) is all zeros.
+    row (no ids, an id outside [0, num_tokens), not exactly ``num_symbols`` symbols unless ``relaxed``,
+    a non-finite result) is all zeros.
 
   Raises:
     ValueError: on a malformed shape or a non-integer dtype (static properties; numpy's decode_batch
@@ -123,10 +130,13 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array) -> tuple[jax
   ok = used & in_range
   safe = jnp.where(ok, ids, 0)
   tok_len = jnp.where(ok, t.token_len[safe], 0)  # [B, L]
-  valid = (lens > 0) & ~jnp.any(used & ~in_range, axis=1) & (tok_len.sum(axis=1) == n_sym)
+  total = tok_len.sum(axis=1)
+  valid = (lens > 0) & ~jnp.any(used & ~in_range, axis=1)
+  if not relaxed:
+    valid = valid & (total == n_sym)
   # Symbol p of the concatenation lies in the token whose [start, end) holds p. For a valid row every
-  # counted token holds >= 1 symbol and the ends reach exactly n_sym, so "number of tokens ending at or
-  # before p" is that token's index; the zero-length tail (unused ids) ends at n_sym and is never hit.
+  # counted token holds >= 1 symbol, so "number of tokens ending at or before p" is that token's index
+  # for every p < total; positions p >= total (only in a short relaxed row) are zero-padded below.
   end = jnp.cumsum(tok_len, axis=1)  # [B, L] inclusive
   start = end - tok_len
   pos = jnp.arange(n_sym)
@@ -134,9 +144,11 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array) -> tuple[jax
   tok_idx = jnp.minimum(tok_idx, width - 1)  # only reached by invalid rows
   tok_id = jnp.take_along_axis(safe, tok_idx, axis=1)
   within = jnp.clip(pos[None, :] - jnp.take_along_axis(start, tok_idx, axis=1), 0, t.token_sym.shape[1] - 1)
-  ints = t.token_sym[tok_id, within]  # [B, n_sym]; garbage (maybe -1) only in invalid rows
+  ints = t.token_sym[tok_id, within]  # [B, n_sym]; garbage (maybe -1) only in invalid rows / the padding
   # fast.FastTokenizer.dequantize, in float32.
-  coeff = (ints + t.min_int).astype(jnp.float32).reshape(-1, fast.HORIZON, t.dims)
+  coeff = (ints + t.min_int).astype(jnp.float32)
+  coeff = jnp.where(pos[None, :] < total[:, None], coeff, 0.0)  # relaxed: missing coefficients are 0
+  coeff = coeff.reshape(-1, fast.HORIZON, t.dims)
   dct = jnp.asarray(fast.dct_matrix(fast.HORIZON), jnp.float32)
   # HIGHEST: the default float32 matmul precision on GPU / TPU (TF32 / bf16 passes, ~3 significant
   # digits) would put cm-level errors on 60 m plans.
@@ -148,6 +160,15 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array) -> tuple[jax
   valid = valid & finite
   traj = jnp.where(valid[:, None, None], rep, 0.0).astype(jnp.float32)
   return traj, valid
+
+
+def symbol_counts(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array) -> jax.Array:
+  """Symbols held by the first ``lengths[b]`` ids of each row (out-of-range ids count 0) -> int32 [B];
+  a strictly decodable row holds exactly ``t.num_symbols``."""
+  ids, lengths = _as_int32(ids, "ids"), _as_int32(lengths, "lengths")
+  used = jnp.arange(ids.shape[1])[None, :] < jnp.clip(lengths, 0, ids.shape[1])[:, None]
+  ok = used & (ids >= 0) & (ids < t.num_tokens)
+  return jnp.sum(jnp.where(ok, t.token_len[jnp.where(ok, ids, 0)], 0), axis=1).astype(jnp.int32)
 
 
 def _as_int32(x: jax.Array, name: str) -> jax.Array:

@@ -14,6 +14,10 @@ and a fallback trajectory, which the PDM Score then scores like any other plan:
     the world's `small` test split this plan *alone* scores PDMS 78.9 (NC 97.8, EP 57.1; stand
     still: 58.8), more than the learned planners, so it turns invalid sequences into good scores
     (SFT Dynamics CoT, 11% invalid: 77.3 with "brake" vs 76.6 with "stand_still").
+
+``relaxed_fast``: FAST ids whose tokens hold too many or too few symbols are cut or zero-padded to a
+full plan (``fast_jax.decode(..., relaxed=True)``, openpi's pi0-FAST decoding) instead of being invalid;
+``Plan.fast_exact`` still says which rows held exactly the right count.
 """
 
 from __future__ import annotations
@@ -76,6 +80,7 @@ class Plan:
   trajectory: Any  # float32 [..., 8, 3] decoded plan, or the fallback (zeros) where invalid
   valid: Any  # bool [...] well-formed sequence whose FAST ids decode
   valid_format: Any  # bool [...] the format alone
+  fast_exact: Any  # bool [...] the FAST ids hold exactly 8 * D symbols (always true where valid, unless relaxed)
   tokens: Any  # int32 [..., L]
   logps: Any  # float32 [..., L]
   length: Any  # int32 [...]
@@ -83,16 +88,19 @@ class Plan:
 
 
 def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: decoding.Generation,
-                ego_state: jax.Array | None = None, fallback: str = "stand_still") -> Plan:
+                ego_state: jax.Array | None = None, fallback: str = "stand_still", relaxed: bool = False
+                ) -> Plan:
   """Format check + FAST decode of generated sequences (traceable, any leading dims).
 
   Invalid rows get ``fallback_plan(ego_state, fallback)``; ``ego_state`` [B, 5] (leading dim of the
-  batch) is needed for "brake".
+  batch) is needed for "brake". ``relaxed``: see the module docstring.
   """
   lead = gen.tokens.shape[:-1]
   parsed = vocab.parse(gen.tokens)
   flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
-  traj, ok = fast_jax.decode(tables, flat(parsed["actions"]), flat(parsed["num_actions"]))
+  ids, lengths = flat(parsed["actions"]), flat(parsed["num_actions"])
+  traj, ok = fast_jax.decode(tables, ids, lengths, relaxed)
+  exact = (fast_jax.symbol_counts(tables, ids, lengths) == tables.num_symbols).reshape(lead)
   traj, ok = traj.reshape(lead + traj.shape[1:]), ok.reshape(lead)
   valid = parsed["valid_format"] & ok
   if fallback == "stand_still" or ego_state is None:
@@ -103,8 +111,8 @@ def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: 
     backup = fallback_plan(ego_state, fallback).reshape((ego_state.shape[0],) + (1,) * (len(lead) - 1)
                                                         + (TRAJ_LEN, 3))
   traj = jnp.where(valid[..., None, None], traj, backup)
-  return Plan(trajectory=traj, valid=valid, valid_format=parsed["valid_format"], tokens=gen.tokens,
-              logps=gen.logps, length=gen.length, dynamics=parsed["dynamics"])
+  return Plan(trajectory=traj, valid=valid, valid_format=parsed["valid_format"], fast_exact=exact,
+              tokens=gen.tokens, logps=gen.logps, length=gen.length, dynamics=parsed["dynamics"])
 
 
 @dataclasses.dataclass
@@ -117,6 +125,7 @@ class Planner:
   tables: fast_jax.FastDecodeTables
   decode: decoding.DecodeConfig = decoding.DecodeConfig()
   fallback: str = "stand_still"  # plan for invalid sequences: one of FALLBACKS
+  relaxed_fast: bool = False  # cut / zero-pad a wrong FAST symbol count (see the module docstring)
 
   def __post_init__(self):
     if self.fallback not in FALLBACKS:
@@ -144,7 +153,8 @@ class Planner:
     """Plans for a batch of observations (greedy unless ``decode.temperature`` > 0)."""
     self.check(obs)
     key = jax.random.key(0) if key is None else key
-    out = _plan_jit(self.config, self.vocab, self.decode, self.fallback, self.params, self.tables,
+    out = _plan_jit(self.config, self.vocab, self.decode, self.fallback, self.relaxed_fast, self.params,
+                    self.tables,
                     jnp.asarray(obs.images), jnp.asarray(obs.instruction, jnp.int32),
                     jnp.asarray(obs.ego_state, jnp.float32), key)
     return jax.device_get(out)
@@ -153,8 +163,8 @@ class Planner:
     return self.plan(obs, key).trajectory
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _plan_jit(config, vocab, decode, fallback, params, tables, images, instruction, ego_state, key):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+def _plan_jit(config, vocab, decode, fallback, relaxed, params, tables, images, instruction, ego_state, key):
   model = policy_lib.Policy(config)
   gen = decoding.generate(model, params, vocab, images, text_ids(vocab, instruction), ego_state, key, decode)
-  return decode_plan(vocab, tables, gen, ego_state, fallback)
+  return decode_plan(vocab, tables, gen, ego_state, fallback, relaxed)

@@ -19,6 +19,7 @@ Row dictionaries: {"method", "name", "overall": {metric: fraction}, "per_family"
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -104,12 +105,18 @@ def load_test_data(policy_dir: str, assets: Mapping[str, Any], *, num_test: int 
 
 
 def evaluate_policy(policy_dir: str, *, num_test: int = 0, world_cache_dir: str = "",
-                    eval_cfg: sft.SFTEvalConfig | None = None) -> dict[str, Any]:
-  """Decode and score a finished SFT / RFT policy on the test split: one row (see the module doc)."""
+                    eval_cfg: sft.SFTEvalConfig | None = None, relaxed_fast: bool | None = None
+                    ) -> dict[str, Any]:
+  """Decode and score a finished SFT / RFT policy on the test split: one row (see the module doc).
+
+  ``eval_cfg`` defaults to the policy's own; ``relaxed_fast`` (when not None) overrides its FAST decoding.
+  """
   assets = policy_kind(policy_dir)
   samples, data, cfg = load_test_data(policy_dir, assets, num_test=num_test, world_cache_dir=world_cache_dir)
   ev = eval_cfg or cfg.eval
-  planner, _ = sft.load(policy_dir, decode=ev.decode_config(), fallback=ev.fallback)
+  if relaxed_fast is not None:
+    ev = dataclasses.replace(ev, relaxed_fast=relaxed_fast)
+  planner, _ = sft.load(policy_dir, **ev.planner_options())
   t0 = time.perf_counter()
   out = sft.evaluate(planner, samples, data, ev, other=False)
   method = method_of(assets)
@@ -127,8 +134,8 @@ def row_from_summary(policy_dir: str) -> dict[str, Any]:
   with open(path) as f:
     summary = json.load(f)
   method = method_of(assets)
-  keep = ("overall", "per_family", "count", "validity", "format_validity", "latency_ms_batch1",
-          "dynamics_accuracy", "decoding", "fallback", "sft", "pdms_gain")
+  keep = ("overall", "per_family", "count", "validity", "format_validity", "fast_exact", "latency_ms_batch1",
+          "dynamics_accuracy", "decoding", "fallback", "relaxed_fast", "sft", "pdms_gain")
   cfg = config_lib.from_dict(sft.SFTConfig, assets["stage_config"])
   return {"method": method, "name": row_name(method), "policy_dir": os.path.abspath(policy_dir),
           "cot": assets["cot"], "horizon": assets["horizon"], "stage": assets["stage"],
@@ -301,13 +308,14 @@ def planning_figure(policy_dirs: Mapping[str, str], path: str, samples: Any, *, 
 
 # CLI entry point ------------------------------------------------------------------------------------
 def main(preset: str, workdir: str, policies: Sequence[str], *, ego_mlp: str = "", num_test: int = 0,
-         world_cache_dir: str = "", figures: bool = True) -> dict[str, Any]:
+         world_cache_dir: str = "", figures: bool = True, relaxed_fast: bool | None = None) -> dict[str, Any]:
   """Evaluate ``policies`` on the test split of world ``preset`` beside the baselines; write DIR/table.md,
   DIR/summary.json and DIR/figures/{families,planning}.png. Returns the summary."""
   if preset not in wconfig.PRESETS:
     raise ValueError(f"--preset: expected one of {wconfig.PRESETS}, got {preset!r}")
   t0 = time.perf_counter()
-  policy_rows = [evaluate_policy(p, num_test=num_test, world_cache_dir=world_cache_dir) for p in policies]
+  policy_rows = [evaluate_policy(p, num_test=num_test, world_cache_dir=world_cache_dir, relaxed_fast=relaxed_fast)
+                 for p in policies]
   for r in policy_rows:
     if r["world_preset"] != preset:
       raise ValueError(f"--policy {r['policy_dir']!r}: trained on world preset {r['world_preset']!r}, "

@@ -425,7 +425,7 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
   t_train = time.perf_counter() - t_start - t_data
 
   # Evaluation on the SFT run's test samples; the starting SFT policy is scored the same way beside it.
-  planner, _ = sft.load(workdir, decode=config.eval.decode_config(), fallback=config.eval.fallback)
+  planner, _ = sft.load(workdir, **config.eval.planner_options())
   tok, tok_params, tok_ident = sft.load_tokenizer(sft_cfg)
   n_test = config.data.num_test or sft_cfg.data.num_test or sft_cfg.world_config().num_test
   test_samples = sft.load_samples(ds, "test", n_test)
@@ -433,7 +433,8 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
                          sft_cfg.data.cache_dir or os.path.join(sft_dir, "data"), test_samples, ds)
   summary = {"method": f"rft_{sft_cfg.cot}", "cot": sft_cfg.cot, "horizon": sft_cfg.k,
              **sft.evaluate(planner, test_samples, test, config.eval)}
-  base = dataclasses.replace(base, decode=config.eval.decode_config(), fallback=config.eval.fallback)
+  base = dataclasses.replace(base, decode=config.eval.decode_config(), fallback=config.eval.fallback,
+                             relaxed_fast=config.eval.relaxed_fast)
   before = sft.evaluate(base, test_samples, test, dataclasses.replace(config.eval, latency_samples=0),
                         other=False)
   summary["sft"] = {"overall": before["overall"], "per_family": before["per_family"],

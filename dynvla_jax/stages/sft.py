@@ -103,6 +103,9 @@ class SFTEvalConfig:
   constrained: bool = False
   latency_samples: int = 8  # batch-1 plans timed for the latency figure
   fallback: str = "stand_still"  # plan for an invalid sequence (policy.planner.FALLBACKS; see there)
+  # Cut / zero-pad FAST ids holding the wrong symbol count (openpi's pi0-FAST "relaxed" decoding) instead
+  # of the fallback. Off by default (FAST's own decoder is strict); the other setting is scored too.
+  relaxed_fast: bool = False
 
   def __post_init__(self):
     if self.fallback not in planner_lib.FALLBACKS:
@@ -113,6 +116,10 @@ class SFTEvalConfig:
 
   def decode_config(self) -> decoding.DecodeConfig:
     return decoding.DecodeConfig(temperature=self.temperature, constrained=self.constrained)
+
+  def planner_options(self) -> dict[str, Any]:
+    """``load``'s keyword arguments for a planner decoding as this config says."""
+    return {"decode": self.decode_config(), "fallback": self.fallback, "relaxed_fast": self.relaxed_fast}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -462,7 +469,8 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
 
 # Loading a trained policy ---------------------------------------------------------------------------
 def load(workdir: str, step: int | None = None, decode: decoding.DecodeConfig | None = None,
-         fallback: str = "stand_still") -> tuple[planner_lib.Planner, dict[str, Any]]:
+         fallback: str = "stand_still", relaxed_fast: bool = False
+         ) -> tuple[planner_lib.Planner, dict[str, Any]]:
   """A trained SFT policy as a ``Planner`` and its checkpoint assets (latest checkpoint by default).
 
   Raises ValueError when ``workdir`` holds no SFT checkpoint (e.g. a tokenizer run).
@@ -483,7 +491,8 @@ def load(workdir: str, step: int | None = None, decode: decoding.DecodeConfig | 
                      f"{assets['fast_fingerprint'][:12]})")
   params, _, _ = checkpoints.load_params(workdir, expected=policy_lib.abstract_params(model_cfg), step=step)
   dec = decode or decoding.DecodeConfig()
-  return planner_lib.Planner(model_cfg, params, vocab, fast_jax.tables(fast_tok), dec, fallback), assets
+  return planner_lib.Planner(model_cfg, params, vocab, fast_jax.tables(fast_tok), dec, fallback,
+                             relaxed_fast), assets
 
 
 # Evaluation -----------------------------------------------------------------------------------------
@@ -493,20 +502,23 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
 
   With ``other`` the policy is also scored with the opposite ``constrained`` setting.
   """
-  traj, valid, vformat, dyn = decode_all(planner, data, eval_cfg.batch_size)
+  traj, valid, vformat, exact, dyn = decode_all(planner, data, eval_cfg.batch_size)
   result = baselines.evaluate(traj, samples)
   cv = baselines.evaluate(np.asarray(baselines.constant_velocity(jnp.asarray(data.ego_state))), samples)
   out = {"overall": result["overall"], "per_family": result["per_family"], "count": result["count"],
          "decoding": dataclasses.asdict(planner.decode), "fallback": planner.fallback,
-         "validity": float(valid.mean()),
-         "format_validity": float(vformat.mean()), "constant_velocity": cv["overall"]}
-  if other:  # the same policy decoded with the opposite format constraint
-    flip = dataclasses.replace(planner, decode=dataclasses.replace(planner.decode,
-                                                                 constrained=not planner.decode.constrained))
-    f_traj, f_valid, f_format, _ = decode_all(flip, data, eval_cfg.batch_size)
-    out["constrained" if flip.decode.constrained else "unconstrained"] = {
-        "validity": float(f_valid.mean()), "format_validity": float(f_format.mean()),
-        "overall": baselines.evaluate(f_traj, samples)["overall"]}
+         "relaxed_fast": planner.relaxed_fast, "validity": float(valid.mean()),
+         "format_validity": float(vformat.mean()), "fast_exact": float((vformat & exact).mean()),
+         "constant_velocity": cv["overall"]}
+  if other:  # the same policy decoded with the opposite format constraint, and with the other FAST decoding
+    flips = {"constrained" if not planner.decode.constrained else "unconstrained": dataclasses.replace(
+                 planner, decode=dataclasses.replace(planner.decode, constrained=not planner.decode.constrained)),
+             "relaxed" if not planner.relaxed_fast else "strict": dataclasses.replace(
+                 planner, relaxed_fast=not planner.relaxed_fast)}
+    for name, flip in flips.items():
+      f_traj, f_valid, f_format, _, _ = decode_all(flip, data, eval_cfg.batch_size)
+      out[name] = {"validity": float(f_valid.mean()), "format_validity": float(f_format.mean()),
+                   "overall": baselines.evaluate(f_traj, samples)["overall"]}
   k = planner.vocab.num_dyn_tokens
   if k:
     truth = data.dynamics[:, :k]
@@ -528,10 +540,11 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
 
 
 def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-  """Plans of every context of ``data``: (trajectory [N, 8, 3], valid [N], format valid [N], dynamics)."""
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+  """Plans of every context of ``data``: (trajectory [N, 8, 3], valid [N], format valid [N], FAST symbol
+  count exact [N], dynamics)."""
   n = len(data)
-  trajs, valid, vformat, dyn = [], [], [], []
+  trajs, valid, vformat, exact, dyn = [], [], [], [], []
   for s in tqdm(range(0, n, batch_size), desc="evaluate", leave=False):
     idx = np.minimum(np.arange(s, s + batch_size), n - 1)  # pad the last batch: one compiled shape
     real = np.arange(s, s + batch_size) < n
@@ -541,8 +554,9 @@ def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int
     trajs.append(p.trajectory[real])
     valid.append(p.valid[real])
     vformat.append(p.valid_format[real])
+    exact.append(p.fast_exact[real])
     dyn.append(p.dynamics[real])
-  return tuple(np.concatenate(x) for x in (trajs, valid, vformat, dyn))
+  return tuple(np.concatenate(x) for x in (trajs, valid, vformat, exact, dyn))
 
 
 def measure_latency(planner: planner_lib.Planner, data: SFTData, samples: int) -> float | None:
@@ -620,7 +634,7 @@ def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
   result = loop.train(make_task(config, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"]),
                       config.optim, config.loop, workdir, mesh=mesh)
   t_train = time.perf_counter() - t_start - t_data
-  planner, _ = load(workdir, decode=config.eval.decode_config(), fallback=config.eval.fallback)
+  planner, _ = load(workdir, **config.eval.planner_options())
   summary = {"method": f"sft_{config.cot}", "cot": config.cot, "horizon": config.k,
              **evaluate(planner, ctx["test_samples"], ctx["test"], config.eval)}
   rows = metrics_lib.read(os.path.join(workdir, metrics_lib.METRICS_FILE))

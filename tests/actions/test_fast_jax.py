@@ -211,3 +211,37 @@ def test_decode_rejects_bad_shapes_and_dtypes(tok):
     fast_jax.decode(t, np.zeros((4, 24), np.int32), np.zeros(3, np.int32))
   with pytest.raises(ValueError, match="expected integer ids"):
     fast_jax.decode(t, np.zeros((4, 24), np.float32), np.zeros(4, np.int32))
+
+
+def test_relaxed_decoding_cuts_and_zero_pads_the_symbol_count(tok, data):
+  """openpi's relaxed FAST decoding: a short row decodes with its missing (highest-frequency)
+  coefficients at zero, a long row is cut to 8 * D symbols; JAX == numpy; strict rejects both."""
+  ids, lengths = tok.encode_batch(data[1][:16])
+  one, n_one = _single_symbol_ids(tok, ids, lengths)  # one symbol per id: cut / pad one symbol at a time
+  n_sym = tok.config.num_symbols
+  t = fast_jax.tables(tok)
+  short = n_one - 3  # the last three coefficients (highest frequency) are missing
+  long = np.concatenate([one, one[:, :5]], axis=1)  # five extra symbols after the full plan
+  n_long = np.full(len(one), n_sym + 5, np.int32)
+  for ids_, lens_ in ((one, short), (long, n_long)):
+    np.testing.assert_array_equal(np.asarray(fast_jax.symbol_counts(t, ids_, lens_)), lens_)
+    strict, strict_valid = tok.decode_batch(ids_, lens_)
+    assert not strict_valid.any() and np.all(strict == 0.0)
+    ref, ref_valid = tok.decode_batch(ids_, lens_, relaxed=True)
+    got, got_valid = jax.jit(fast_jax.decode, static_argnums=3)(t, ids_, lens_, True)
+    assert ref_valid.all()
+    np.testing.assert_array_equal(np.asarray(got_valid), ref_valid)
+    np.testing.assert_allclose(np.asarray(got), ref, atol=ATOL, rtol=0)
+  # The long rows are the exact plans (the extra symbols are dropped).
+  exact, _ = tok.decode_batch(one, n_one)
+  np.testing.assert_allclose(tok.decode_batch(long, n_long, relaxed=True)[0], exact, atol=1e-6)
+  # The short rows are the exact plans with the last three coefficients set to 0.
+  ints, _ = tok.quantize(data[1][:16])  # the symbols the ids spell
+  ints[:, -3:] = -tok.min_int  # the symbol of coefficient 0
+  np.testing.assert_allclose(tok.decode_batch(one, short, relaxed=True)[0], tok.dequantize(ints), atol=1e-6)
+  # Rows with an out-of-range id stay invalid when relaxed.
+  bad = one.copy()
+  bad[:, 0] = tok.num_tokens
+  _, v = tok.decode_batch(bad, n_one, relaxed=True)
+  assert not v.any()
+  assert not np.asarray(fast_jax.decode(t, bad, n_one, True)[1]).any()

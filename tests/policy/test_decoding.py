@@ -137,3 +137,30 @@ def test_invalid_sequences_get_the_fallback_plan(setup, fast_tok):
   plan = planner_lib.decode_plan(vocab, fast_jax.tables(fast_tok), gen, ego, "brake")
   assert not bool(jnp.any(plan.valid))
   np.testing.assert_allclose(np.asarray(plan.trajectory), np.asarray(planner_lib.fallback_plan(ego, "brake")))
+
+
+def test_relaxed_fast_decodes_a_short_action_segment(setup, fast_tok):
+  """A well-formed sequence whose FAST ids miss the last symbols: strict -> invalid (fallback), relaxed ->
+  a plan (its missing coefficients zero) marked not exact; an exact sequence is the same either way."""
+  vocab = setup[0]
+  tables = fast_jax.tables(fast_tok)
+  traj = synthetic.trajectories(B, seed=3)
+  ids, lengths = fast_tok.encode_batch(traj)
+  vocab_ids = fast_tok.bpe.get_vocab()
+  one = np.asarray([[vocab_ids[c] for c in "".join(fast_tok.bpe.id_to_token(int(i)) for i in r[:n])]
+                    for r, n in zip(ids, lengths)], np.int32)  # one symbol per id
+  n_sym = fast_tok.config.num_symbols
+  slot = np.arange(vocab.num_dyn_tokens) % vocab.tokens_per_step
+  dyn = np.broadcast_to(np.asarray(vocab.dyn_low)[slot], (B, vocab.num_dyn_tokens))  # a valid code per slot
+  plans = {}
+  for name, n in (("full", n_sym), ("short", n_sym - 2)):
+    y, _ = vocab.targets(dyn, one, np.full(B, n))
+    gen = decoding.Generation(tokens=jnp.asarray(y), logps=jnp.zeros(y.shape), length=jnp.full(B, vocab.max_len))
+    plans[name] = {r: jax.device_get(planner_lib.decode_plan(vocab, tables, gen, relaxed=r)) for r in (False, True)}
+  for r in (False, True):
+    assert plans["full"][r].valid.all() and plans["full"][r].fast_exact.all()
+  np.testing.assert_array_equal(plans["full"][True].trajectory, plans["full"][False].trajectory)
+  assert plans["short"][False].valid_format.all() and not plans["short"][False].valid.any()
+  assert plans["short"][True].valid.all() and not plans["short"][True].fast_exact.any()
+  want, _ = fast_tok.decode_batch(one, np.full(B, n_sym - 2), relaxed=True)
+  np.testing.assert_allclose(plans["short"][True].trajectory, want, atol=1e-4)

@@ -49,6 +49,9 @@ def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
   for k in ("nc", "dac", "ttc", "comfort", "ep", "pdms", "ade"):
     assert np.isfinite(summary["overall"][k]), k
   assert 0.0 <= summary["validity"] <= summary["format_validity"] <= 1.0
+  assert 0.0 <= summary["fast_exact"] <= summary["format_validity"] and summary["relaxed_fast"] is False
+  # Also scored with the other FAST decoding: relaxed rescues the well-formed rows of a wrong symbol count.
+  assert summary["relaxed"]["validity"] >= summary["validity"]
   assert set(summary["dynamics_accuracy"]) >= {"all", "ego_slots", "env_slots"}
   assert 0.0 < summary["constant_velocity"]["pdms"] <= 1.0
   assert os.path.exists(os.path.join(wd, "fast", "fast_tokenizer.json"))
