@@ -88,6 +88,22 @@ def _fmt_seconds(s: float | None) -> str:
   return f"{s // 60}:{s % 60:02d}"
 
 
+def study_finding(study: Mapping[str, Any], default: str = "sft_dynamics") -> str:
+  """One sentence comparing an ablation study with the paper, whose tables all have the default DynVLA
+  setting (the run named ``default``: Dynamics CoT, K = 2, (4, 4) tokens, the full tokenizer) on top."""
+  rows = [r for r in study.get("rows", []) if r.get("overall")]
+  ref = next((r for r in rows if r.get("name") == default), None)
+  if ref is None or len(rows) < 2:
+    return ""
+  label = lambda r: ", ".join(f"{v}" for v in r.get("label", {}).values()) or r["name"]  # noqa: E731
+  best = max(rows, key=lambda r: r["overall"]["pdms"])
+  pct = lambda r: f"{100 * r['overall']['pdms']:.1f}"  # noqa: E731
+  if best is ref:
+    return (f"The default ({label(ref)}, {pct(ref)} PDMS) scores highest, as in the paper (holds).")
+  return (f"The paper's default ({label(ref)}) scores {pct(ref)} PDMS here, below {label(best)} at {pct(best)}: "
+          f"the measured order differs from the paper's.")
+
+
 def write(workdir: str, state: Mapping[str, Any]) -> str:
   """Write ``workdir/report.md`` and ``workdir/summary.json`` from the finished stages; returns the path."""
   from dynvla_jax.stages import evaluate
@@ -156,6 +172,9 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
     lines += ["## Ablations (`python -m experiments.ablate`)", ""]
     for name, st in studies:
       lines += [f"**{name}** ([ablations/{name}.md](ablations/{name}.md))", "", st["table"], ""]
+      finding = study_finding(st)
+      if finding:
+        lines += [f"- {finding}", ""]
   lines += ["## Stages", "", "| stage | wall time | commit | config |", "|---|---:|---|---|"]
   total = 0.0
   for name, rec in state.get("stages", {}).items():

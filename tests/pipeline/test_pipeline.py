@@ -190,3 +190,15 @@ def test_ablation_studies_rows_and_tables(tmp_path):
            "latency_ms_batch1": 15.0}]
   text = ablate.study_table("cot", rows)
   assert "| Dynamics CoT | 16 | 15.0 | 90.0 | 95.0 | 85.0 | 100.0 | 70.0 | 76.6 | 89.0 |" in text
+
+
+def test_study_finding_says_whether_the_default_tops_the_study():
+  def row(name, label, pdms):
+    return {"name": name, "label": {"CoT": label}, "overall": {"pdms": pdms}}
+
+  study = {"rows": [row("sft_none", "none", 0.75), row("sft_meta", "textual", 0.79), row("sft_dynamics", "Dynamics CoT", 0.77)]}
+  text = report.study_finding(study)
+  assert "Dynamics CoT" in text and "77.0" in text and "textual at 79.0" in text and "differs" in text
+  study["rows"][1]["overall"]["pdms"] = 0.70
+  assert "holds" in report.study_finding(study) and "77.0" in report.study_finding(study)
+  assert report.study_finding({"rows": study["rows"][:2]}) == ""  # no default row: nothing to compare
