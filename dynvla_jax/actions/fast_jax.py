@@ -124,12 +124,7 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: boo
                      f"{lengths.shape}")
   width = ids.shape[1]
   n_sym = t.num_symbols
-  lens = jnp.clip(lengths, 0, width)
-  used = jnp.arange(width)[None, :] < lens[:, None]  # [B, L]
-  in_range = (ids >= 0) & (ids < t.num_tokens)
-  ok = used & in_range
-  safe = jnp.where(ok, ids, 0)
-  tok_len = jnp.where(ok, t.token_len[safe], 0)  # [B, L]
+  lens, used, in_range, safe, tok_len = _used_tokens(t, ids, lengths)
   total = tok_len.sum(axis=1)
   valid = (lens > 0) & ~jnp.any(used & ~in_range, axis=1)
   if not relaxed:
@@ -165,10 +160,19 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: boo
 def symbol_counts(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array) -> jax.Array:
   """Symbols held by the first ``lengths[b]`` ids of each row (out-of-range ids count 0) -> int32 [B];
   a strictly decodable row holds exactly ``t.num_symbols``."""
-  ids, lengths = _as_int32(ids, "ids"), _as_int32(lengths, "lengths")
-  used = jnp.arange(ids.shape[1])[None, :] < jnp.clip(lengths, 0, ids.shape[1])[:, None]
-  ok = used & (ids >= 0) & (ids < t.num_tokens)
-  return jnp.sum(jnp.where(ok, t.token_len[jnp.where(ok, ids, 0)], 0), axis=1).astype(jnp.int32)
+  tok_len = _used_tokens(t, _as_int32(ids, "ids"), _as_int32(lengths, "lengths"))[-1]
+  return tok_len.sum(axis=1).astype(jnp.int32)
+
+
+def _used_tokens(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array):
+  """int32 ids [B, L], lengths [B] -> (lengths clipped to [0, L], used [B, L], in range [B, L], ids with the
+  unused / out-of-range ones set to 0, symbols held per id [B, L] (0 where unused or out of range))."""
+  lens = jnp.clip(lengths, 0, ids.shape[1])
+  used = jnp.arange(ids.shape[1])[None, :] < lens[:, None]
+  in_range = (ids >= 0) & (ids < t.num_tokens)
+  ok = used & in_range
+  safe = jnp.where(ok, ids, 0)
+  return lens, used, in_range, safe, jnp.where(ok, t.token_len[safe], 0)
 
 
 def _as_int32(x: jax.Array, name: str) -> jax.Array:
