@@ -26,15 +26,14 @@ from typing import Any
 
 import numpy as np
 
+from dynvla_jax import checks
 from dynvla_jax.actions import cache, fast, synthetic
 
 SOURCES: tuple[str, ...] = ("world", "synthetic")
 NAIVE_TOKENS = fast.HORIZON * fast.POSE_DIM  # one token per pose and dimension: 24
 
 
-def _check(cond: bool, field: str, allowed: str, got: Any) -> None:
-  if not cond:
-    raise ValueError(f"ExperimentConfig.{field}: expected {allowed}, got {got!r}")
+_check = checks.checker("ExperimentConfig")
 
 
 @dataclasses.dataclass(frozen=True)

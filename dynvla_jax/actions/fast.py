@@ -74,6 +74,8 @@ from typing import Any
 import numpy as np
 from tokenizers import Tokenizer, models, trainers
 
+from dynvla_jax import checks
+
 HORIZON = 8  # poses per trajectory (NAVSIM: 8 poses at 0.5 s)
 POSE_DIM = 3  # (x, y, heading)
 REPRESENTATIONS: tuple[str, ...] = ("absolute", "absolute_xy", "delta", "delta_xy")
@@ -86,9 +88,7 @@ BPE_FILE = "fast_bpe.json"
 META_FILE = "fast_tokenizer.json"
 
 
-def _check(cond: bool, field: str, allowed: str, got: Any) -> None:
-  if not cond:
-    raise ValueError(f"FastConfig.{field}: expected {allowed}, got {got!r}")
+_check = checks.checker("FastConfig")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,12 +14,11 @@ import dataclasses
 import math
 from typing import Any
 
+from dynvla_jax import checks
 from dynvla_jax.world import config as wconfig
 
 
-def _check(cond: bool, field: str, allowed: str, got: Any) -> None:
-  if not cond:
-    raise ValueError(f"ClosedLoopConfig.{field}: expected {allowed}, got {got!r}")
+_check = checks.checker("ClosedLoopConfig")
 
 
 def _multiple(x: float, step: float) -> bool:

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import flax.linen as nn
 
+from dynvla_jax import checks
 from dynvla_jax.models import layers
 from dynvla_jax.models import vq
 
@@ -59,9 +60,7 @@ VARIANTS: dict[str, dict[str, int]] = {
 }
 
 
-def _check(cond: bool, field: str, allowed: str, got: Any) -> None:
-  if not cond:
-    raise ValueError(f"TokenizerConfig.{field}: expected {allowed}, got {got!r}")
+_check = checks.checker("TokenizerConfig")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +92,7 @@ class TokenizerConfig:
   vq_beta: float = 0.25  # commitment weight beta
   codebook_init_std: float = 1.0  # std of the initial codes (the encoder outputs have about unit scale)
   vq_normalize: bool = False  # L2-normalise e and codes before the lookup (cosine-similarity VQ)
+  vq_linear: bool = False  # SimVQ codes: frozen basis times one learned linear map (models.vq)
   # Ablation switches (paper Table 5).
   decouple: bool = True  # separate ego/env queries + codebooks + action regularization
   image_branch: bool = True  # train / run the image decoder D_img
@@ -273,7 +273,8 @@ class DynamicsTokenizer(nn.Module):
     self.encoder = tr(depth=c.enc_layers, name="encoder")
     self.to_vq = nn.Dense(c.d_vq, name="to_vq")
     if c.decouple:
-      vq_kw = dict(dim=c.d_vq, beta=c.vq_beta, init_std=c.codebook_init_std, normalize=c.vq_normalize)
+      vq_kw = dict(dim=c.d_vq, beta=c.vq_beta, init_std=c.codebook_init_std, normalize=c.vq_normalize,
+                   linear=c.vq_linear)
       self.vq_ego = vq.VectorQuantizer(c.m_ego, **vq_kw, name="vq_ego")
       self.vq_env = vq.VectorQuantizer(c.m_env, **vq_kw, name="vq_env")
       self.act_fc1 = nn.Dense(c.action_hidden, name="action_fc1")
@@ -281,7 +282,7 @@ class DynamicsTokenizer(nn.Module):
     else:
       self.vq_joint = vq.VectorQuantizer(c.vocab_size, dim=c.d_vq, beta=c.vq_beta,
                                          init_std=c.codebook_init_std, normalize=c.vq_normalize,
-                                         name="vq_joint")
+                                         linear=c.vq_linear, name="vq_joint")
     zeros = nn.initializers.zeros
     if c.image_branch:
       self.img_embed = nn.Dense(c.hidden, dtype=dt, name="img_embed")

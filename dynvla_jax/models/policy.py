@@ -30,6 +30,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from dynvla_jax import checks
 from dynvla_jax.models import layers
 
 Params = Any
@@ -45,9 +46,7 @@ VARIANTS: dict[str, dict[str, int]] = {
 }
 
 
-def _check(cond: bool, field: str, allowed: str, got: Any) -> None:
-  if not cond:
-    raise ValueError(f"PolicyConfig.{field}: expected {allowed}, got {got!r}")
+_check = checks.checker("PolicyConfig")
 
 
 @dataclasses.dataclass(frozen=True)

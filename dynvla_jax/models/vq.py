@@ -65,9 +65,17 @@ class VectorQuantizer(nn.Module):
   # code by L2 distance is then the one of highest cosine similarity, and code usage is much less
   # sensitive to the encoder's output scale. Off = the plain VQ-VAE lookup.
   normalize: bool = False
+  # SimVQ (Zhu et al. 2024, "Addressing representation collapse in vector quantized models with one
+  # linear layer"): the codes are C = sg(B) W, a frozen basis B (the ``codebook`` param: random or
+  # data-initialised) times one learned D x D matrix W (``codebook_proj``, identity at init). Every code
+  # moves with W, so codes that are nobody's nearest neighbour still follow the encoder outputs instead
+  # of being stranded where they started. Off = the codes themselves are the learned parameters.
+  linear: bool = False
 
   def setup(self):
     self.codebook = self.param("codebook", nn.initializers.normal(self.init_std), (self.num_codes, self.dim))
+    if self.linear:
+      self.codebook_proj = self.param("codebook_proj", lambda _, shape: jnp.eye(shape[0]), (self.dim, self.dim))
 
   def __call__(self, e: jax.Array) -> tuple[jax.Array, dict[str, Any]]:
     if e.shape[-1] != self.dim:
@@ -90,6 +98,8 @@ class VectorQuantizer(nn.Module):
 
   def _codes(self) -> jax.Array:
     codebook = self.codebook.astype(jnp.float32)
+    if self.linear:
+      codebook = jax.lax.stop_gradient(codebook) @ self.codebook_proj.astype(jnp.float32)
     return _l2_normalize(codebook) if self.normalize else codebook
 
   def embed(self, indices: jax.Array) -> jax.Array:

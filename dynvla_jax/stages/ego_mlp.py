@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from dynvla_jax import checks
 from dynvla_jax.metrics import baselines
 from dynvla_jax.train import checkpoints
 from dynvla_jax.train import config as config_lib
@@ -68,9 +69,7 @@ NUM_COMMANDS = len(schema.COMMANDS)
 MIN_STD = 1e-2  # ego-state features with a smaller train std are only centred, not scaled
 
 
-def _check(cond: bool, cls: str, field: str, allowed: str, got: Any) -> None:
-  if not cond:
-    raise ValueError(f"{cls}.{field}: expected {allowed}, got {got!r}")
+_check = checks.check
 
 
 # Configs --------------------------------------------------------------------------------------------

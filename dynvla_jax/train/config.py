@@ -33,10 +33,10 @@ import os
 import typing
 from typing import Any, Callable, Mapping, Sequence
 
+from dynvla_jax import checks
 
-def _check(cond: bool, cls: str, field: str, allowed: str, got: Any) -> None:
-  if not cond:
-    raise ValueError(f"{cls}.{field}: expected {allowed}, got {got!r}")
+
+_check = checks.check
 
 
 @dataclasses.dataclass(frozen=True)

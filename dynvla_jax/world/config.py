@@ -12,6 +12,8 @@ import dataclasses
 import math
 from typing import Any
 
+from dynvla_jax import checks
+
 # Scenario families: each is a labelled ability in the spirit of Bench2Drive. The order is part of the
 # data format (``Sample.family`` stores the index), so only ever append.
 FAMILIES: tuple[str, ...] = (
@@ -34,9 +36,7 @@ TRAJ_DT = 0.5  # s between trajectory poses
 SCENE_HORIZON = 5.0  # s of logged agent future the PDM score reads (t .. t + 5 s)
 
 
-def _check(cond: bool, field: str, allowed: str, got: Any) -> None:
-  if not cond:
-    raise ValueError(f"WorldConfig.{field}: expected {allowed}, got {got!r}")
+_check = checks.checker("WorldConfig")
 
 
 @dataclasses.dataclass(frozen=True)

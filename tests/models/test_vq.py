@@ -77,3 +77,23 @@ def test_usage_ema_and_dead_code_restart():
 def test_wrong_code_width_raises():
   with pytest.raises(ValueError, match="expected"):
     _apply(jnp.zeros((4, 3)), jnp.zeros((1, 2, 5)))
+
+
+def test_simvq_codes_are_frozen_basis_times_learned_map():
+  """linear=True: the codes are sg(basis) @ W, W starts at identity, and only W receives the gradient."""
+  basis = jnp.array([[0.0, 0.0], [2.0, 0.0]])
+  m = vq.VectorQuantizer(num_codes=2, dim=2, linear=True)
+  e = jnp.array([[[1.5, 0.5]]])
+  params = m.init(jax.random.key(0), e)["params"]
+  np.testing.assert_array_equal(params["codebook_proj"], np.eye(2))
+  params = {"codebook": basis, "codebook_proj": jnp.array([[1.0, 0.0], [0.0, 3.0]])}
+  w = np.asarray(params["codebook_proj"])
+  q, aux = m.apply({"params": params}, e)
+  np.testing.assert_allclose(m.apply({"params": params}, jnp.array([0, 1]), method=m.embed), basis @ w)
+  assert int(aux["indices"][0, 0]) == 1
+  np.testing.assert_allclose(q, [[[2.0, 0.0]]])
+  grads = jax.grad(lambda p: m.apply({"params": p}, e)[1]["loss"])(params)
+  np.testing.assert_array_equal(grads["codebook"], np.zeros((2, 2)))
+  # codebook loss mean((e - q)^2) over 2 dims, q = basis[1] W = (2, 0): dL/dq = -(e - q) = (0.5, -0.5) and
+  # dL/dW = basis[1]^T dL/dq = [[1, -1], [0, 0]] (only the commitment term, which W does not enter, is left)
+  np.testing.assert_allclose(grads["codebook_proj"], [[1.0, -1.0], [0.0, 0.0]], atol=1e-6)
