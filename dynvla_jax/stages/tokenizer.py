@@ -158,6 +158,11 @@ class TokenizerStageConfig:
     if want != got:
       raise ValueError(f"TokenizerStageConfig.model: expected (image_size, bev_size, num_bev_classes) = "
                        f"{want} of world preset {self.data.world_preset!r}, got {got}")
+    if self.codebook.restart and self.model.vq_linear:
+      # A restart writes encoder outputs into the codes; with SimVQ codes (basis x map) it would write
+      # them into the frozen basis, where they would not be the codes.
+      raise ValueError("TokenizerStageConfig.codebook.restart: expected False with model.vq_linear=True "
+                       "(SimVQ codes are a frozen basis times a learned map), got True")
 
   def world_config(self) -> wconfig.WorldConfig:
     return wconfig.get_world_config(self.data.world_preset)

@@ -89,3 +89,9 @@ def test_batches_depend_on_the_step_only_and_bad_batches_raise():
 def test_unknown_override_key_names_the_valid_ones():
   with pytest.raises(ValueError, match=r"unknown config key 'modle.hidden'.*valid keys: \[.*'model.hidden'"):
     config_lib.parse_cli(["--workdir", "/tmp/x", "modle.hidden=3"], stage.PRESETS)
+
+
+def test_dead_code_restart_and_simvq_codes_are_exclusive():
+  with pytest.raises(ValueError, match=r"codebook.restart: expected False with model.vq_linear=True"):
+    config_lib.parse_cli(["--workdir", "/tmp/x", "codebook.restart=true", "model.vq_linear=true"],
+                         stage.PRESETS)
