@@ -13,26 +13,40 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 import pytest  # noqa: E402
 
 
+def _tiny_world_cfg():
+  from dynvla_jax.world import config as wconfig
+  return wconfig.get_world_config("tiny", gen_batch=16, num_train=64, num_val=16, num_test=32)
+
+
+_TINY_BATCH = []  # the session's tiny batch, generated at most once (collection or first use)
+
+
+def _tiny_batch():
+  if not _TINY_BATCH:
+    from dynvla_jax.world import dataset
+    _TINY_BATCH.append(dataset.generate(_tiny_world_cfg(), "test", 0, 16))
+  return _TINY_BATCH[0]
+
+
 def pytest_collection_finish(session):
   """Start the 8-device child processes as soon as collection is done, when their checks were collected:
-  they run beside the rest of the suite (which mostly keeps one core busy) instead of after it."""
+  they run beside the rest of the suite (which mostly keeps one core busy) instead of after it. They get
+  the tiny batch this process generates anyway (``tiny_batch``), so that neither compiles the world."""
   for item in session.items:
     if item.nodeid.startswith("tests/sharding/test_multi_device.py::test_on_eight_simulated_devices"):
-      item.module.start_children()
+      item.module.start_children(_tiny_batch())
       return
 
 
 @pytest.fixture(scope="session")
 def tiny_world_cfg():
-  from dynvla_jax.world import config as wconfig
-  return wconfig.get_world_config("tiny", gen_batch=16, num_train=64, num_val=16, num_test=32)
+  return _tiny_world_cfg()
 
 
 @pytest.fixture(scope="session")
-def tiny_batch(tiny_world_cfg):
+def tiny_batch():
   """The first 16 test samples (two per family) of the tiny world."""
-  from dynvla_jax.world import dataset
-  return dataset.generate(tiny_world_cfg, "test", 0, 16)
+  return _tiny_batch()
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Every training stage on 8 simulated CPU devices: meshes (8, 1), (4, 2), (2, 4) against one device.
+"""Every training stage on 8 simulated CPU devices: meshes (8, 1) and (4, 2) against one device.
 
 Not collected by the suite itself (the name does not start with ``test_``): ``test_multi_device.py``
 runs this file in a child pytest with ``XLA_FLAGS=--xla_force_host_platform_device_count=8`` (the flag
@@ -13,11 +13,14 @@ metrics must match within 1e-5 relative, and the final parameters within 1e-5 of
 per-element comparison would test noise: the attention key bias has an exactly-zero true gradient,
 softmax ignores a constant shift, and Adam turns the rounding noise in that gradient into steps of up
 to lr). The RFT rollouts of every step must give the same tokens for the same keys on every mesh. A
-checkpoint of each stage's sharded state restores exactly onto another mesh. The train loop itself
-(fresh run on (4, 2), resumed on (2, 4)) and the ``--mesh`` flag are checked on a small linear task.
+checkpoint of each stage's sharded state restores exactly onto another mesh ((2, 4) for SFT and RFT:
+4-way FSDP placement is checked there, without compiling every step a third time, which cost a quarter
+of this file's time). The train loop itself (fresh run on (4, 2), resumed on (2, 4)) and the ``--mesh``
+flag are checked on a small linear task.
 """
 
 import dataclasses
+import os
 
 import jax
 import numpy as np
@@ -40,8 +43,9 @@ from dynvla_jax.train import state as state_lib
 from dynvla_jax.world import text
 from tests.sharding import linear_task
 
-MESHES = ("data=8", "data=4,fsdp=2", "data=2,fsdp=4")
+MESHES = ("data=8", "data=4,fsdp=2")
 RTOL = 1e-5
+SAMPLES_ENV = "DYNVLA_TEST_SAMPLES"  # set by test_multi_device.start_children: the parent's tiny batch
 
 pytestmark = pytest.mark.skipif(jax.device_count() != 8, reason="needs 8 (simulated) devices: see the docstring")
 
@@ -95,10 +99,30 @@ def _restore_on_other_mesh(workdir: str, state: state_lib.TrainState, spec: str,
 
 @pytest.fixture(scope="module")
 def samples(tiny_world_cfg):
-  """The tiny world's first 16 test samples (conftest's ``tiny_batch``, generated in this process)."""
+  """The tiny world's first 16 test samples: the parent's ``tiny_batch`` when it passed them as a shard
+  (``test_multi_device.SAMPLES_ENV``), else generated in this process."""
   from dynvla_jax.world import dataset
 
+  path = os.environ.get(SAMPLES_ENV)
+  if path:
+    return dataset.load_shard(path)
   return jax.device_get(dataset.generate(tiny_world_cfg, "test", 0, 16))
+
+
+def test_world_generation_sharded_matches_one_device(samples, tiny_world_cfg):
+  """With 8 host devices the world generator shards the scene axis; the samples equal the parent's
+  one-device ones (images and BEV exactly, floats up to codegen rounding: XLA compiles the per-device
+  shape differently)."""
+  from dynvla_jax.world import dataset
+
+  if not os.environ.get(SAMPLES_ENV):
+    pytest.skip(f"needs the one-device samples of the parent suite (${SAMPLES_ENV})")
+  assert jax.local_device_count() == 8 and tiny_world_cfg.gen_batch % 8 == 0
+  got = dataset.generate(tiny_world_cfg, "test", 0, 16)
+  np.testing.assert_array_equal(got.images, samples.images)
+  np.testing.assert_array_equal(got.bev, samples.bev)
+  np.testing.assert_allclose(got.trajectory, samples.trajectory, atol=1e-5)
+  np.testing.assert_allclose(got.scene.agent_box, samples.scene.agent_box, atol=1e-4)
 
 
 @pytest.fixture(scope="module")
@@ -170,7 +194,7 @@ def test_tokenizer_meshes_match_one_device(tmp_path):
 
   runs = _steps_on_meshes(init, lambda mesh: with_nothing, [task.batch(s) for s in range(3)])
   _check_against_one_device(runs, ("loss", "loss/mse", "loss/vq", "loss/act", "grad_norm"))
-  state = runs["data=2,fsdp=4"][0]
+  state = runs["data=4,fsdp=2"][0]
   _restore_on_other_mesh(str(tmp_path / "ck"), state, "data=8", step=_save(str(tmp_path / "ck"), state))
 
 
@@ -190,8 +214,8 @@ def test_sft_meshes_match_one_device(tmp_path, samples, policy_setup):
 
   runs = _steps_on_meshes(init, lambda mesh: with_nothing, [task.batch(s) for s in range(3)])
   _check_against_one_device(runs, ("loss", "loss/act", "acc/act", "grad_norm"))
-  state = runs["data=2,fsdp=4"][0]
-  _restore_on_other_mesh(str(tmp_path / "ck"), state, "data=4,fsdp=2", step=_save(str(tmp_path / "ck"), state))
+  state = runs["data=4,fsdp=2"][0]
+  _restore_on_other_mesh(str(tmp_path / "ck"), state, "data=2,fsdp=4", step=_save(str(tmp_path / "ck"), state))
 
 
 def _rft_policy(model_cfg: policy_lib.PolicyConfig, vocab: vocab_lib.Vocab) -> dict:
@@ -242,8 +266,8 @@ def test_rft_steps_and_rollouts_match_one_device(tmp_path, samples, policy_setup
       np.testing.assert_array_equal(roll["mask"], roll1["mask"], err_msg=spec)
       for k in ("old_logp", "ref_logp", "adv"):
         np.testing.assert_allclose(roll[k], roll1[k], rtol=RTOL, atol=RTOL, err_msg=f"{spec} {k}")
-  state = runs["data=2,fsdp=4"][0]
-  _restore_on_other_mesh(str(tmp_path / "ck"), state, "data=4,fsdp=2", step=_save(str(tmp_path / "ck"), state))
+  state = runs["data=4,fsdp=2"][0]
+  _restore_on_other_mesh(str(tmp_path / "ck"), state, "data=2,fsdp=4", step=_save(str(tmp_path / "ck"), state))
 
 
 def test_loop_resumes_a_sharded_run_on_another_mesh(tmp_path):

@@ -1,7 +1,8 @@
 """The 8-device checks (``multi_device_checks.py``), run in child processes with simulated CPU devices.
 
 ``XLA_FLAGS=--xla_force_host_platform_device_count=8`` only takes effect before JAX starts, so the checks
-run in two child pytest processes (RFT alone, everything else in the other), started together so that
+run in two child pytest processes (RFT alone, everything else in the other, including the world
+generator sharded over 8 devices against this process's one-device samples), started together so that
 both CPU cores compile at once. The children compile with LLVM optimisation off
 (``--xla_backend_optimization_level=0``): their programs run a few tiny steps, so the time is all
 compilation, and they compare meshes against one device inside the same process. They start right
@@ -33,10 +34,11 @@ PROCESS = os.path.join(HERE, "multi_process_run.py")
 CHILD_FLAGS = "--xla_force_host_platform_device_count=8"  # conftest already turns LLVM optimisation off
 # Child process -> pytest -k expression (RFT's rollout + PDM program takes as long as the rest together).
 GROUPS = {"rft": "test_rft", "others": "not test_rft"}
-CHECKS = ("test_tokenizer_meshes_match_one_device", "test_sft_meshes_match_one_device",
+CHECKS = ("test_world_generation_sharded_matches_one_device", "test_tokenizer_meshes_match_one_device", "test_sft_meshes_match_one_device",
           "test_rft_steps_and_rollouts_match_one_device", "test_loop_resumes_a_sharded_run_on_another_mesh",
           "test_cli_mesh_flag_spans_the_devices")
 TIMEOUT_S = 1200
+SAMPLES_ENV = "DYNVLA_TEST_SAMPLES"  # a world shard (dataset.save_shard) holding the parent's tiny batch
 
 
 def _outcomes(xml_path: str) -> dict[str, tuple[str, str]]:
@@ -59,15 +61,22 @@ def _outcomes(xml_path: str) -> dict[str, tuple[str, str]]:
 _CHILDREN: dict[str, tuple[subprocess.Popen, str]] = {}  # group -> (process, junit XML path), once per session
 
 
-def start_children() -> None:
+def start_children(samples=None) -> None:
   """Start the child groups (idempotent). ``conftest.pytest_collection_finish`` calls this right after
-  collection, so that the children compile beside the rest of the suite; each generates its own tiny
-  world samples (``multi_device_checks.samples``)."""
+  collection with the session's tiny batch, so that the children compile beside the rest of the suite
+  and read the samples from a shard (``SAMPLES_ENV``) instead of each generating them (compiling the
+  world's generator for 8 devices: ~30 s each); without ``samples`` they generate their own."""
   if _CHILDREN:
     return
   work = tempfile.mkdtemp(prefix="dynvla_multi_device_")
   env = {**os.environ, "JAX_PLATFORMS": "cpu",
          "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + CHILD_FLAGS).strip()}
+  if samples is not None:
+    from dynvla_jax.world import dataset
+
+    path = os.path.join(work, "tiny_batch.npz")
+    dataset.save_shard(path, samples)
+    env[SAMPLES_ENV] = path
   for group, expr in GROUPS.items():
     xml = os.path.join(work, f"{group}.xml")
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k", expr, f"--junitxml={xml}",

@@ -1,4 +1,8 @@
-"""The generated samples: schema, determinism, split disjointness, physical consistency."""
+"""The generated samples: schema, determinism, split disjointness, physical consistency.
+
+Generation sharded over 8 host devices is checked against these one-device samples in
+``tests/sharding/multi_device_checks.py`` (an 8-device child process).
+"""
 
 import jax
 import numpy as np
@@ -124,29 +128,3 @@ def test_behaviour_per_family(tiny_batch):
 def test_bad_ranges_raise(tiny_world_cfg, split, start, size):
   with pytest.raises(ValueError):
     dataset.generate(tiny_world_cfg, split, start, size)
-
-
-def test_generation_sharded_over_host_devices_matches(tiny_batch, tmp_path):
-  """With 2 XLA host devices the scene axis is sharded; the samples stay the same (images exactly,
-  floats up to codegen rounding: XLA compiles the per-device shape differently)."""
-  import os
-  import subprocess
-  import sys
-
-  out_path = tmp_path / "sharded.npz"
-  code = (
-      "import jax, numpy as np\n"
-      "from dynvla_jax.world import config, dataset\n"
-      "assert len(jax.local_devices()) == 2\n"
-      "cfg = config.get_world_config('tiny', gen_batch=16, num_train=64, num_val=16, num_test=32)\n"
-      "b = dataset.generate(cfg, 'test', 0, 16)\n"
-      f"np.savez({str(out_path)!r}, images=b.images, bev=b.bev, trajectory=b.trajectory, box=b.scene.agent_box)\n")
-  env = dict(os.environ, JAX_PLATFORMS="cpu",  # the parent's XLA flags (its compile options) plus 2 devices
-             XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
-  out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
-  assert out.returncode == 0, out.stderr[-2000:]
-  got = np.load(out_path)
-  np.testing.assert_array_equal(got["images"], tiny_batch.images)
-  np.testing.assert_array_equal(got["bev"], tiny_batch.bev)
-  np.testing.assert_allclose(got["trajectory"], tiny_batch.trajectory, atol=1e-5)
-  np.testing.assert_allclose(got["box"], tiny_batch.scene.agent_box, atol=1e-4)
