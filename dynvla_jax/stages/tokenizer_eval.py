@@ -5,6 +5,11 @@ Metrics (``evaluate``), each against the trivial baseline the tokens must beat:
   BEV     mIoU and pixel accuracy of argmax BEV_{t+1} vs. "copy the current BEV_t";
   action  MAE / RMSE of the action head vs. "predict the val-mean motion";
   codes   active codes, share of the codebook and perplexity per codebook, over all val pairs.
+  image / BEV ``other_tokens``: the same decoders fed another scene's tokens (the batch's tokens rolled
+          by half a batch, so from another clip). A decoder that reads the dynamics tokens does worse
+          with them; ``token_gain_db`` / ``token_miou_gain`` (own tokens minus another scene's) is what
+          the tokens themselves contribute, while the gains over copying also count what the decoders
+          predict from the current view alone.
 The per-batch function is jitted and returns sums (big_vision's evaluator pattern); the host reduces.
 
 Figures (``write_figures``, PNG under WORKDIR/figures/), after the paper's figures:
@@ -57,11 +62,15 @@ def _eval_batch(module: dt.DynamicsTokenizer, params: Any, batch: Any, mask: jax
   c = module.config
   out, aux = module.apply({"params": params}, batch.obs_t, batch.obs_t1, batch.bev_t)
   res = {"tokens": aux["tokens"], "count": jnp.sum(mask)}
+  other = jnp.roll(aux["tokens"], batch.obs_t.shape[0] // 2, axis=0)  # another clip's tokens (clip-major)
+  other_img, other_bev = module.apply({"params": params}, batch.obs_t, batch.bev_t, other,
+                                      method=dt.DynamicsTokenizer.decode)
   if c.image_branch:
     cur = dt.image_to_float(batch.obs_t) * 0.5 + 0.5
     gt = dt.image_to_float(batch.obs_t1) * 0.5 + 0.5
     pred = jnp.clip(out["image"], -1.0, 1.0) * 0.5 + 0.5
-    for name, x in (("model", pred), ("copy", cur)):
+    pred_other = jnp.clip(other_img, -1.0, 1.0) * 0.5 + 0.5
+    for name, x in (("model", pred), ("copy", cur), ("other_tokens", pred_other)):
       mse = jnp.mean((x - gt) ** 2, axis=(1, 2, 3))
       res[f"image/{name}/mse"] = jnp.sum(mse * mask)
       res[f"image/{name}/psnr"] = jnp.sum(_psnr(mse) * mask)
@@ -74,6 +83,7 @@ def _eval_batch(module: dt.DynamicsTokenizer, params: Any, batch: Any, mask: jax
     gt = jnp.where(m > 0, batch.bev_t1.astype(jnp.int32), k)
     res["bev/model/confusion"] = _confusion(pred, gt, k + 1)[:k, :k]
     res["bev/copy/confusion"] = _confusion(batch.bev_t.astype(jnp.int32), gt, k + 1)[:k, :k]
+    res["bev/other_tokens/confusion"] = _confusion(jnp.argmax(other_bev, axis=-1), gt, k + 1)[:k, :k]
   if c.decouple:
     res["action"] = out["action"]
   return res
@@ -112,18 +122,20 @@ def evaluate(tok: dt.Tokenizer, params: Any, clips: Any, cfg: Any) -> dict[str, 
   out: dict[str, Any] = {"num_pairs": int(count), "num_clips": int(len(clips))}
   if c.image_branch:
     img = {}
-    for name in ("model", "copy"):
+    for name in ("model", "copy", "other_tokens"):
       img[name] = {m: float(sums[f"image/{name}/{m}"] / count) for m in ("mse", "psnr", "ssim")}
       img[name]["psnr_of_mean_mse"] = float(-10 * np.log10(max(img[name]["mse"], _PSNR_MSE_FLOOR)))
     img["psnr_gain_db"] = img["model"]["psnr"] - img["copy"]["psnr"]
+    img["token_gain_db"] = img["model"]["psnr"] - img["other_tokens"]["psnr"]
     out["image"] = img
   if c.bev_branch:
     bev = {}
-    for name in ("model", "copy"):
+    for name in ("model", "copy", "other_tokens"):
       miou, acc, per_class = _miou(np.asarray(sums[f"bev/{name}/confusion"]))
       bev[name] = {"miou": miou, "pixel_accuracy": acc,
                    "iou_per_class": dict(zip(schema.BEV_CLASSES, per_class))}
     bev["miou_gain"] = bev["model"]["miou"] - bev["copy"]["miou"]
+    bev["token_miou_gain"] = bev["model"]["miou"] - bev["other_tokens"]["miou"]
     out["bev"] = bev
   if c.decouple:
     pred = np.concatenate(actions)

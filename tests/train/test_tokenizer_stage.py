@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 
 from dynvla_jax.stages import tokenizer as stage
+from dynvla_jax.stages import tokenizer_eval
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.train import loop
 from dynvla_jax.train import metrics
@@ -48,6 +49,13 @@ def test_main_trains_evaluates_plots_and_resumes(tmp_path):
   tok, params = stage.load(wd)
   b = stage.synthetic_clips(_config(4).world_config(), 2, seed=5).pairs(np.arange(2), np.array([1, 2]))
   assert tok.encode(params, b.obs_t, b.obs_t1).shape == (2, 8)
+  assert np.isfinite(summary["image"]["token_gain_db"]) and np.isfinite(summary["bev"]["token_miou_gain"])
+  # Four copies of one clip, 8 pairs per eval batch: "another scene's tokens" (rolled by half a batch)
+  # are then this scene's own, so the diagnostic must read exactly zero.
+  one = stage.synthetic_clips(_config(4).world_config(), 1, seed=5)
+  same = stage.Clips(**{f: np.repeat(getattr(one, f), 4, axis=0) for f in ("images", "bev", "ego_motion")})
+  diag = tokenizer_eval.evaluate(tok, params, same, _config(4).eval)
+  assert diag["image"]["token_gain_db"] == 0.0 and diag["bev"]["token_miou_gain"] == 0.0
   with pytest.raises(ValueError, match="different config"):
     stage.main(_config(4, hidden="48"), wd)
 
