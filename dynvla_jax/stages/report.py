@@ -153,12 +153,12 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
                    f"vs {img['copy']['ssim']:.3f}.")
     if bev:
       lines.append(f"- BEV mIoU {bev['model']['miou']:.3f} vs {bev['copy']['miou']:.3f} for copying BEV_t.")
-    if "token_gain_db" in img or "token_miou_gain" in bev:
-      parts = []
-      if "token_gain_db" in img:
-        parts.append(f"PSNR {img['other_tokens']['psnr']:.2f} dB ({img['token_gain_db']:+.2f} dB from the own tokens)")
-      if "token_miou_gain" in bev:
-        parts.append(f"BEV mIoU {bev['other_tokens']['miou']:.3f} ({bev['token_miou_gain']:+.3f})")
+    parts = []
+    if "token_gain_db" in img:
+      parts.append(f"PSNR {img['other_tokens']['psnr']:.2f} dB ({img['token_gain_db']:+.2f} dB from the own tokens)")
+    if "token_miou_gain" in bev:
+      parts.append(f"BEV mIoU {bev['other_tokens']['miou']:.3f} ({bev['token_miou_gain']:+.3f})")
+    if parts:
       lines.append("- Decoded with another scene's tokens: " + ", ".join(parts) + ". Near zero means the "
                    "decoders predict the future from the current view and barely read the dynamics tokens.")
     for name, c in codes.items():

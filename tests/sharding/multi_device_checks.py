@@ -42,10 +42,10 @@ from dynvla_jax.train import sharding
 from dynvla_jax.train import state as state_lib
 from dynvla_jax.world import text
 from tests.sharding import linear_task
+from tests.sharding.test_multi_device import SAMPLES_ENV  # the parent's tiny batch, as a shard
 
 MESHES = ("data=8", "data=4,fsdp=2")
 RTOL = 1e-5
-SAMPLES_ENV = "DYNVLA_TEST_SAMPLES"  # set by test_multi_device.start_children: the parent's tiny batch
 
 pytestmark = pytest.mark.skipif(jax.device_count() != 8, reason="needs 8 (simulated) devices: see the docstring")
 

@@ -34,8 +34,8 @@ PROCESS = os.path.join(HERE, "multi_process_run.py")
 CHILD_FLAGS = "--xla_force_host_platform_device_count=8"  # conftest already turns LLVM optimisation off
 # Child process -> pytest -k expression (RFT's rollout + PDM program takes as long as the rest together).
 GROUPS = {"rft": "test_rft", "others": "not test_rft"}
-CHECKS = ("test_world_generation_sharded_matches_one_device", "test_tokenizer_meshes_match_one_device", "test_sft_meshes_match_one_device",
-          "test_rft_steps_and_rollouts_match_one_device", "test_loop_resumes_a_sharded_run_on_another_mesh",
+CHECKS = ("test_world_generation_sharded_matches_one_device", "test_tokenizer_meshes_match_one_device",
+          "test_sft_meshes_match_one_device", "test_rft_steps_and_rollouts_match_one_device", "test_loop_resumes_a_sharded_run_on_another_mesh",
           "test_cli_mesh_flag_spans_the_devices")
 TIMEOUT_S = 1200
 SAMPLES_ENV = "DYNVLA_TEST_SAMPLES"  # a world shard (dataset.save_shard) holding the parent's tiny batch
