@@ -93,6 +93,11 @@ class TokenizerConfig:
   codebook_init_std: float = 1.0  # std of the initial codes (the encoder outputs have about unit scale)
   vq_normalize: bool = False  # L2-normalise e and codes before the lookup (cosine-similarity VQ)
   vq_linear: bool = False  # SimVQ codes: frozen basis times one learned linear map (models.vq)
+  # "vq": the paper's nearest-code VQ with learned codebooks; "fsq": finite scalar quantization
+  # (models.vq.FiniteScalarQuantizer), a fixed grid of prod(fsq_levels) codes per codebook that cannot
+  # collapse and has no VQ loss. The vq_* fields above apply to "vq" only.
+  quantizer: str = "vq"
+  fsq_levels: tuple[int, ...] = (4, 4, 4)  # digits per FSQ code; prod = codes per codebook (4*4*4 = 64)
   # Ablation switches (paper Table 5).
   decouple: bool = True  # separate ego/env queries + codebooks + action regularization
   image_branch: bool = True  # train / run the image decoder D_img
@@ -134,6 +139,14 @@ class TokenizerConfig:
            "three positive floats", self.action_scale)
     _check(len(self.action_mean) == 3, "action_mean", "three floats", self.action_mean)
     _check(self.dtype in ("float32", "bfloat16"), "dtype", "'float32' or 'bfloat16'", self.dtype)
+    _check(self.quantizer in ("vq", "fsq"), "quantizer", "'vq' or 'fsq'", self.quantizer)
+    if self.quantizer == "fsq":
+      _check(isinstance(self.fsq_levels, tuple) and len(self.fsq_levels) >= 1
+             and all(isinstance(v, int) and v >= 2 for v in self.fsq_levels), "fsq_levels",
+             "a tuple of ints >= 2", self.fsq_levels)
+      sizes = sorted(set(self.codebooks.values()))
+      _check(sizes == [int(np.prod(self.fsq_levels))], "fsq_levels",
+             f"levels whose product is the codebook size {sizes} (e.g. (4, 4, 4) for 64)", self.fsq_levels)
 
   # Derived sizes ------------------------------------------------------------------------------------
   @property
@@ -272,17 +285,20 @@ class DynamicsTokenizer(nn.Module):
       self.queries = self.param("queries", nn.initializers.normal(0.02), (c.num_tokens, c.hidden))
     self.encoder = tr(depth=c.enc_layers, name="encoder")
     self.to_vq = nn.Dense(c.d_vq, name="to_vq")
+
+    def quantizer(num_codes: int, name: str) -> nn.Module:
+      if c.quantizer == "fsq":
+        return vq.FiniteScalarQuantizer(c.fsq_levels, c.d_vq, name=name)
+      return vq.VectorQuantizer(num_codes, dim=c.d_vq, beta=c.vq_beta, init_std=c.codebook_init_std,
+                                normalize=c.vq_normalize, linear=c.vq_linear, name=name)
+
     if c.decouple:
-      vq_kw = dict(dim=c.d_vq, beta=c.vq_beta, init_std=c.codebook_init_std, normalize=c.vq_normalize,
-                   linear=c.vq_linear)
-      self.vq_ego = vq.VectorQuantizer(c.m_ego, **vq_kw, name="vq_ego")
-      self.vq_env = vq.VectorQuantizer(c.m_env, **vq_kw, name="vq_env")
+      self.vq_ego = quantizer(c.m_ego, "vq_ego")
+      self.vq_env = quantizer(c.m_env, "vq_env")
       self.act_fc1 = nn.Dense(c.action_hidden, name="action_fc1")
       self.act_fc2 = nn.Dense(3, name="action_fc2")
     else:
-      self.vq_joint = vq.VectorQuantizer(c.vocab_size, dim=c.d_vq, beta=c.vq_beta,
-                                         init_std=c.codebook_init_std, normalize=c.vq_normalize,
-                                         linear=c.vq_linear, name="vq_joint")
+      self.vq_joint = quantizer(c.vocab_size, "vq_joint")
     zeros = nn.initializers.zeros
     if c.image_branch:
       self.img_embed = nn.Dense(c.hidden, dtype=dt, name="img_embed")

@@ -25,6 +25,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import flax.linen as nn
 
 
@@ -105,6 +106,68 @@ class VectorQuantizer(nn.Module):
   def embed(self, indices: jax.Array) -> jax.Array:
     """Codebook lookup: int [...] -> [..., D] (the normalised codes when ``normalize``)."""
     return _lookup(self._codes(), indices)
+
+
+class FiniteScalarQuantizer(nn.Module):
+  """Finite scalar quantization (FSQ; Mentzer et al. 2023, "Finite Scalar Quantization: VQ-VAE Made
+  Simple") with the same interface as ``VectorQuantizer``: ``__call__(e [B, N, D]) -> (z_st, aux)``.
+
+  e is projected to len(levels) scalars, each bounded by tanh to ``levels[i]`` values and rounded with a
+  straight-through gradient; the code id is the mixed-radix number of the rounded digits, so there are
+  prod(levels) codes (levels (4, 4, 4) = 64, the paper's M). The codes form a fixed grid, so none can be
+  stranded (no collapse by construction, no codebook or commitment loss: ``loss`` is 0), and the
+  rounding error is at most half a grid step, whatever the encoder's output scale. The rounded digits
+  (scaled to [-1, 1]) are projected back to D for the decoders.
+  """
+
+  levels: tuple[int, ...]
+  dim: int  # D = d_VQ
+
+  @property
+  def num_codes(self) -> int:
+    return int(np.prod(self.levels))
+
+  def setup(self):
+    self.down = nn.Dense(len(self.levels), name="down")
+    self.up = nn.Dense(self.dim, name="up")
+
+  def _bound(self, h: jax.Array) -> jax.Array:
+    """h [..., d] -> values in (-(L-1)/2, (L-1)/2) per digit, shifted so that rounding gives L values."""
+    levels = jnp.asarray(self.levels, jnp.float32)
+    half = (levels - 1.0) * (1.0 - 1e-3) / 2.0
+    offset = jnp.where(jnp.mod(levels, 2) == 0, 0.5, 0.0)
+    shift = jnp.arctanh(offset / half)
+    return jnp.tanh(h + shift) * half - offset
+
+  def __call__(self, e: jax.Array) -> tuple[jax.Array, dict[str, Any]]:
+    if e.shape[-1] != self.dim:
+      raise ValueError(f"FiniteScalarQuantizer: expected [..., {self.dim}], got {e.shape}")
+    b = self._bound(self.down(e.astype(jnp.float32)))
+    digits = b + jax.lax.stop_gradient(jnp.round(b) - b)  # integers in [-(L//2), (L-1)//2], straight-through
+    indices = self._digits_to_index(jnp.round(b))
+    zero = jnp.zeros((), jnp.float32)
+    aux = {"indices": indices, "loss": zero, "codebook_loss": zero, "commitment_loss": zero,
+           **usage_stats(indices, self.num_codes)}
+    return self.up(self._scale(digits)), aux
+
+  def _scale(self, digits: jax.Array) -> jax.Array:
+    return digits / jnp.asarray([lv // 2 for lv in self.levels], jnp.float32)
+
+  def _digits_to_index(self, digits: jax.Array) -> jax.Array:
+    shifted = (digits + jnp.asarray([lv // 2 for lv in self.levels], jnp.float32)).astype(jnp.int32)
+    basis = np.cumprod((1,) + tuple(self.levels[:-1])).astype(np.int32)
+    return jnp.sum(shifted * basis, axis=-1).astype(jnp.int32)
+
+  def index_to_digits(self, indices: jax.Array) -> jax.Array:
+    """Code ids [...] -> rounded digits [..., len(levels)] (the inverse of the mixed-radix id)."""
+    basis = np.cumprod((1,) + tuple(self.levels[:-1])).astype(np.int32)
+    levels = np.asarray(self.levels, np.int32)
+    shifted = (indices[..., None] // basis) % levels
+    return (shifted - levels // 2).astype(jnp.float32)
+
+  def embed(self, indices: jax.Array) -> jax.Array:
+    """Code ids [...] -> z [..., D], the value ``__call__`` gives for that code."""
+    return self.up(self._scale(self.index_to_digits(indices)))
 
 
 def _lookup(codebook: jax.Array, indices: jax.Array) -> jax.Array:

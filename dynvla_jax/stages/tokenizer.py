@@ -158,6 +158,9 @@ class TokenizerStageConfig:
     if want != got:
       raise ValueError(f"TokenizerStageConfig.model: expected (image_size, bev_size, num_bev_classes) = "
                        f"{want} of world preset {self.data.world_preset!r}, got {got}")
+    if self.codebook.restart and self.model.quantizer == "fsq":
+      raise ValueError("TokenizerStageConfig.codebook.restart: expected False with model.quantizer='fsq' "
+                       "(FSQ codes are a fixed grid: none can die), got True")
     if self.codebook.restart and self.model.vq_linear:
       # A restart writes encoder outputs into the codes; with SimVQ codes (basis x map) it would write
       # them into the frozen basis, where they would not be the codes.
@@ -465,7 +468,12 @@ def compute_losses(cfg: TokenizerStageConfig, out: dict[str, jax.Array], aux: di
 
 def data_init_codebooks(model_cfg: dt.TokenizerConfig, params: Any, batch: TokenizerBatch,
                         rng: jax.Array) -> Any:
-  """Codebooks set to distinct encoder outputs of ``batch`` (plus 1% noise), one draw per codebook."""
+  """Codebooks set to distinct encoder outputs of ``batch`` (plus 1% noise), one draw per codebook.
+
+  FSQ has no learned codes (a fixed grid): its params are returned unchanged.
+  """
+  if model_cfg.quantizer == "fsq":
+    return params
   e = dt.DynamicsTokenizer(model_cfg).apply({"params": params}, batch.obs_t, batch.obs_t1,
                                            method=dt.DynamicsTokenizer.encode_continuous)
   n_ego = model_cfg.n_ego
@@ -482,6 +490,7 @@ def data_init_codebooks(model_cfg: dt.TokenizerConfig, params: Any, batch: Token
     codes = pool[pick] + 0.01 * spread * jax.random.normal(k_noise, (size, model_cfg.d_vq))
     key = f"vq_{name}"
     params[key] = {**params[key], "codebook": codes.astype(params[key]["codebook"].dtype)}
+  return params
   return params
 
 

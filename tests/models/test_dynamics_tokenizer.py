@@ -64,6 +64,22 @@ def test_token_ranges_with_and_without_decoupling(default):
   assert tok.config.token_range()[0].tolist() == [0] * 4 + [16] * 4
 
 
+def test_fsq_tokens_decode_to_the_values_the_forward_pass_used():
+  cfg = dt.TokenizerConfig(**{**TINY, "quantizer": "fsq", "fsq_levels": (4, 4)})
+  m = dt.DynamicsTokenizer(cfg)
+  o_t, o_t1, bev = _inputs()
+  params = m.init(jax.random.key(0), o_t, o_t1, bev)["params"]
+
+  def run(mdl):
+    z, tokens, _ = mdl.quantize(mdl.encode_continuous(o_t, o_t1))
+    return z, tokens, mdl.embed_tokens(tokens)
+
+  z, tokens, z_again = m.apply({"params": params}, method=run)
+  low, high = cfg.token_range()
+  assert np.all((np.asarray(tokens) >= low) & (np.asarray(tokens) < high))
+  np.testing.assert_allclose(z_again, z, atol=1e-5)  # transfer (decode of given ids) sees the same z
+
+
 def test_untrained_decoders_copy_the_current_frame(default):
   tok, params = default
   o_t, o_t1, bev = _inputs()
@@ -130,11 +146,14 @@ def test_bad_inputs_raise_value_error(default, case, match):
 
 
 @pytest.mark.parametrize("field, value", [("patch_size", 5), ("num_heads", 3), ("image_branch", None),
-                                          ("dtype", "float16"), ("m_ego", 0)])
+                                          ("dtype", "float16"), ("m_ego", 0), ("quantizer", "rvq"),
+                                          ("fsq_levels", (4, 4, 2))])
 def test_invalid_configs_raise(field, value):
   kw = {**TINY, field: value}
   if field == "image_branch":
     kw.update(image_branch=False, bev_branch=False)
+  if field == "fsq_levels":  # 32 codes for codebooks of 64
+    kw.update(quantizer="fsq")
   with pytest.raises(ValueError, match=f"TokenizerConfig.{field}"):
     dt.TokenizerConfig(**kw)
 

@@ -97,3 +97,31 @@ def test_simvq_codes_are_frozen_basis_times_learned_map():
   # codebook loss mean((e - q)^2) over 2 dims, q = basis[1] W = (2, 0): dL/dq = -(e - q) = (0.5, -0.5) and
   # dL/dW = basis[1]^T dL/dq = [[1, -1], [0, 0]] (only the commitment term, which W does not enter, is left)
   np.testing.assert_allclose(grads["codebook_proj"], [[1.0, -1.0], [0.0, 0.0]], atol=1e-6)
+
+
+def _fsq(levels=(4, 4, 4), dim=8):
+  m = vq.FiniteScalarQuantizer(levels, dim)
+  params = m.init(jax.random.key(0), jnp.zeros((1, 1, dim)))
+  return m, params
+
+
+def test_fsq_ids_cover_the_grid_and_embed_inverts_them():
+  m, params = _fsq()
+  # Push each of the 3 projected scalars through its 4 levels: a grid of inputs in the projection's
+  # input space, found by least squares, reaches every one of the 4^3 = 64 codes.
+  kernel = np.asarray(params["params"]["down"]["kernel"])  # [8, 3]
+  target = np.stack(np.meshgrid(*[np.linspace(-3, 3, 9)] * 3, indexing="ij"), -1).reshape(-1, 3)
+  e = jnp.asarray(np.linalg.lstsq(kernel.T, (target - np.asarray(params["params"]["down"]["bias"])).T,
+                                  rcond=None)[0].T[None], jnp.float32)
+  z, aux = m.apply(params, e)
+  assert aux["indices"].min() >= 0 and aux["indices"].max() < 64
+  assert int(aux["active_codes"]) == 64  # no code is unreachable
+  np.testing.assert_allclose(m.apply(params, aux["indices"], method=m.embed), z, atol=1e-5)
+  assert float(aux["loss"]) == 0.0
+
+
+def test_fsq_straight_through_gradient_reaches_the_encoder():
+  m, params = _fsq()
+  e = jax.random.normal(jax.random.key(3), (2, 4, 8))
+  g = jax.grad(lambda x: jnp.sum(m.apply(params, x)[0] ** 2))(e)
+  assert float(jnp.abs(g).sum()) > 0.0  # rounding is differentiated as the identity

@@ -99,6 +99,12 @@ def test_unknown_override_key_names_the_valid_ones():
     config_lib.parse_cli(["--workdir", "/tmp/x", "modle.hidden=3"], stage.PRESETS)
 
 
+def test_dead_code_restart_and_fsq_are_exclusive():
+  with pytest.raises(ValueError, match=r"codebook.restart: expected False with model.quantizer='fsq'"):
+    config_lib.parse_cli(["--workdir", "/tmp/x", "codebook.restart=true", "model.quantizer=fsq"],
+                         stage.PRESETS)
+
+
 def test_dead_code_restart_and_simvq_codes_are_exclusive():
   with pytest.raises(ValueError, match=r"codebook.restart: expected False with model.vq_linear=True"):
     config_lib.parse_cli(["--workdir", "/tmp/x", "codebook.restart=true", "model.vq_linear=true"],
