@@ -94,8 +94,8 @@ class TokenizerConfig:
   vq_normalize: bool = False  # L2-normalise e and codes before the lookup (cosine-similarity VQ)
   vq_linear: bool = False  # SimVQ codes: frozen basis times one learned linear map (models.vq)
   # "vq": the paper's nearest-code VQ with learned codebooks; "fsq": finite scalar quantization
-  # (models.vq.FiniteScalarQuantizer), a fixed grid of prod(fsq_levels) codes per codebook that cannot
-  # collapse and has no VQ loss. The vq_* fields above apply to "vq" only.
+  # (models.vq.FiniteScalarQuantizer), a fixed grid of prod(fsq_levels) codes per codebook, none of which
+  # can be stranded, and no VQ loss. The vq_* fields above apply to "vq" only.
   quantizer: str = "vq"
   fsq_levels: tuple[int, ...] = (4, 4, 4)  # digits per FSQ code; prod = codes per codebook (4*4*4 = 64)
   # Ablation switches (paper Table 5).

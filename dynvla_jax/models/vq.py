@@ -115,9 +115,10 @@ class FiniteScalarQuantizer(nn.Module):
   e is projected to len(levels) scalars, each bounded by tanh to ``levels[i]`` values and rounded with a
   straight-through gradient; the code id is the mixed-radix number of the rounded digits, so there are
   prod(levels) codes (levels (4, 4, 4) = 64, the paper's M). The codes form a fixed grid, so none can be
-  stranded (no collapse by construction, no codebook or commitment loss: ``loss`` is 0), and the
-  rounding error is at most half a grid step, whatever the encoder's output scale. The rounded digits
-  (scaled to [-1, 1]) are projected back to D for the decoders.
+  stranded far from the encoder's outputs (there is no codebook or commitment loss: ``loss`` is 0), and
+  the rounding error is at most half a grid step whatever the encoder's output scale. How many codes
+  are used still depends on how much the encoder's outputs vary. The rounded digits (scaled to [-1, 1])
+  are projected back to D for the decoders.
   """
 
   levels: tuple[int, ...]

@@ -67,14 +67,14 @@ def test_token_ranges_with_and_without_decoupling(default):
 def test_fsq_tokens_decode_to_the_values_the_forward_pass_used():
   cfg = dt.TokenizerConfig(**{**TINY, "quantizer": "fsq", "fsq_levels": (4, 4)})
   m = dt.DynamicsTokenizer(cfg)
-  o_t, o_t1, bev = _inputs()
-  params = m.init(jax.random.key(0), o_t, o_t1, bev)["params"]
+  o_t, o_t1, _ = _inputs()
 
-  def run(mdl):
-    z, tokens, _ = mdl.quantize(mdl.encode_continuous(o_t, o_t1))
+  def run(mdl, a, b):  # the encoder and the quantizers only (no decoder is built)
+    z, tokens, _ = mdl.quantize(mdl.encode_continuous(a, b))
     return z, tokens, mdl.embed_tokens(tokens)
 
-  z, tokens, z_again = m.apply({"params": params}, method=run)
+  params = jax.jit(lambda k: m.init(k, o_t, o_t1, method=run))(jax.random.key(0))
+  z, tokens, z_again = jax.jit(lambda p: m.apply(p, o_t, o_t1, method=run))(params)
   low, high = cfg.token_range()
   assert np.all((np.asarray(tokens) >= low) & (np.asarray(tokens) < high))
   np.testing.assert_allclose(z_again, z, atol=1e-5)  # transfer (decode of given ids) sees the same z
