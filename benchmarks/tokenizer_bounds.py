@@ -176,7 +176,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
   ap.add_argument("--preset", default="small")
   ap.add_argument("--steps", type=int, default=0, help="training steps of each bound (0: the preset's)")
   ap.add_argument("--part", choices=("encoder", "oracle", "both"), default="both")
-  ap.add_argument("--cache-dir", default="", help="the tokenizer stage's clip cache (default: a temp dir)")
+  ap.add_argument("--cache-dir", default="",
+                  help="the tokenizer stage's clip cache (default: runs/PRESET/cache/tokenizer, what make run fills)")
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--out", default="")
   ap.add_argument("overrides", nargs="*", help="key=value overrides of the tokenizer stage config")
