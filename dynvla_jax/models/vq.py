@@ -144,27 +144,35 @@ class FiniteScalarQuantizer(nn.Module):
     if e.shape[-1] != self.dim:
       raise ValueError(f"FiniteScalarQuantizer: expected [..., {self.dim}], got {e.shape}")
     b = self._bound(self.down(e.astype(jnp.float32)))
-    digits = b + jax.lax.stop_gradient(jnp.round(b) - b)  # integers in [-(L//2), (L-1)//2], straight-through
-    indices = self._digits_to_index(jnp.round(b))
+    rounded = jnp.round(b)  # integers in [-(L//2), (L-1)//2]
+    digits = b + jax.lax.stop_gradient(rounded - b)  # straight-through
+    indices = self._digits_to_index(rounded)
     zero = jnp.zeros((), jnp.float32)
     aux = {"indices": indices, "loss": zero, "codebook_loss": zero, "commitment_loss": zero,
            **usage_stats(indices, self.num_codes)}
     return self.up(self._scale(digits)), aux
 
+  @property
+  def _half(self) -> np.ndarray:
+    """L // 2 per digit: the offset from rounded digits to [0, L), and their scale to [-1, 1]."""
+    return np.asarray(self.levels, np.int32) // 2
+
+  @property
+  def _basis(self) -> np.ndarray:
+    """Place values of the mixed-radix code id: 1, L_0, L_0 L_1, ..."""
+    return np.cumprod((1,) + tuple(self.levels[:-1])).astype(np.int32)
+
   def _scale(self, digits: jax.Array) -> jax.Array:
-    return digits / jnp.asarray([lv // 2 for lv in self.levels], jnp.float32)
+    return digits / self._half.astype(np.float32)
 
   def _digits_to_index(self, digits: jax.Array) -> jax.Array:
-    shifted = (digits + jnp.asarray([lv // 2 for lv in self.levels], jnp.float32)).astype(jnp.int32)
-    basis = np.cumprod((1,) + tuple(self.levels[:-1])).astype(np.int32)
-    return jnp.sum(shifted * basis, axis=-1).astype(jnp.int32)
+    shifted = (digits + self._half).astype(jnp.int32)
+    return jnp.sum(shifted * self._basis, axis=-1).astype(jnp.int32)
 
   def index_to_digits(self, indices: jax.Array) -> jax.Array:
     """Code ids [...] -> rounded digits [..., len(levels)] (the inverse of the mixed-radix id)."""
-    basis = np.cumprod((1,) + tuple(self.levels[:-1])).astype(np.int32)
-    levels = np.asarray(self.levels, np.int32)
-    shifted = (indices[..., None] // basis) % levels
-    return (shifted - levels // 2).astype(jnp.float32)
+    shifted = (indices[..., None] // self._basis) % np.asarray(self.levels, np.int32)
+    return (shifted - self._half).astype(jnp.float32)
 
   def embed(self, indices: jax.Array) -> jax.Array:
     """Code ids [...] -> z [..., D], the value ``__call__`` gives for that code."""

@@ -160,7 +160,7 @@ class TokenizerStageConfig:
                        f"{want} of world preset {self.data.world_preset!r}, got {got}")
     if self.codebook.restart and self.model.quantizer == "fsq":
       raise ValueError("TokenizerStageConfig.codebook.restart: expected False with model.quantizer='fsq' "
-                       "(FSQ codes are a fixed grid: none can die), got True")
+                       "(FSQ codes are a fixed grid: there are no learned codes to re-seed), got True")
     if self.codebook.restart and self.model.vq_linear:
       # A restart writes encoder outputs into the codes; with SimVQ codes (basis x map) it would write
       # them into the frozen basis, where they would not be the codes.

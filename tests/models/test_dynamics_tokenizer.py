@@ -152,7 +152,7 @@ def test_invalid_configs_raise(field, value):
   kw = {**TINY, field: value}
   if field == "image_branch":
     kw.update(image_branch=False, bev_branch=False)
-  if field == "fsq_levels":  # 32 codes for codebooks of 64
+  if field == "fsq_levels":  # 32 codes for TINY's codebooks of 16
     kw.update(quantizer="fsq")
   with pytest.raises(ValueError, match=f"TokenizerConfig.{field}"):
     dt.TokenizerConfig(**kw)
