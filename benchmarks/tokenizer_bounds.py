@@ -154,15 +154,15 @@ def oracle_bound(cfg: stage.TokenizerStageConfig, train: stage.Clips, val: stage
       if image is not None:
         pred = np.clip(np.asarray(image), -1, 1) * 0.5 + 0.5
         gt = np.asarray(dt.image_to_float(b.obs_t1)) * 0.5 + 0.5
-        psnr += float(jnp.sum(tokenizer_eval._psnr(jnp.mean((pred - gt) ** 2, axis=(1, 2, 3)))))
+        psnr += float(jnp.sum(tokenizer_eval.psnr(jnp.mean((pred - gt) ** 2, axis=(1, 2, 3)))))
       if bev is not None:
-        conf = conf + np.asarray(tokenizer_eval._confusion(jnp.argmax(bev, -1), b.bev_t1, k))
+        conf = conf + np.asarray(tokenizer_eval.confusion(jnp.argmax(bev, -1), b.bev_t1, k))
       count += b.obs_t.shape[0]
     res: dict[str, Any] = {"train_seconds": round(time.perf_counter() - t0, 1)}
     if m.image_branch:
       res["psnr"] = round(psnr / count, 4)
     if m.bev_branch:
-      res["miou"] = round(tokenizer_eval._miou(conf)[0], 4)
+      res["miou"] = round(tokenizer_eval.miou(conf)[0], 4)
     out[name] = res
   if m.image_branch:
     out["psnr_gain_db"] = round(out["oracle"]["psnr"] - out["none"]["psnr"], 4)

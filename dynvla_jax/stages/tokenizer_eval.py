@@ -45,11 +45,12 @@ from dynvla_jax.world import schema  # noqa: E402
 _PSNR_MSE_FLOOR = 1e-6  # per-image PSNR is capped at 60 dB (identical frames would give +inf)
 
 
-def _psnr(mse: jax.Array) -> jax.Array:
+def psnr(mse: jax.Array) -> jax.Array:
+  """Per-image PSNR in dB of images in [0, 1] from their MSE, capped at 60 dB."""
   return -10.0 * jnp.log10(jnp.maximum(mse, _PSNR_MSE_FLOOR))
 
 
-def _confusion(pred: jax.Array, target: jax.Array, c: int) -> jax.Array:
+def confusion(pred: jax.Array, target: jax.Array, c: int) -> jax.Array:
   """[C, C] counts, rows = target class, columns = predicted class."""
   idx = target.reshape(-1).astype(jnp.int32) * c + pred.reshape(-1).astype(jnp.int32)
   return jnp.bincount(idx, length=c * c).reshape(c, c).astype(jnp.float32)
@@ -73,7 +74,7 @@ def _eval_batch(module: dt.DynamicsTokenizer, params: Any, batch: Any, mask: jax
     for name, x in (("model", pred), ("copy", cur), ("other_tokens", pred_other)):
       mse = jnp.mean((x - gt) ** 2, axis=(1, 2, 3))
       res[f"image/{name}/mse"] = jnp.sum(mse * mask)
-      res[f"image/{name}/psnr"] = jnp.sum(_psnr(mse) * mask)
+      res[f"image/{name}/psnr"] = jnp.sum(psnr(mse) * mask)
       res[f"image/{name}/ssim"] = jnp.sum(perceptual.ssim(x, gt) * mask)
   if c.bev_branch:
     pred = jnp.argmax(out["bev_logits"], axis=-1)
@@ -81,15 +82,16 @@ def _eval_batch(module: dt.DynamicsTokenizer, params: Any, batch: Any, mask: jax
     # Masked-out examples are sent to an extra class row that is dropped afterwards.
     k = c.num_bev_classes
     gt = jnp.where(m > 0, batch.bev_t1.astype(jnp.int32), k)
-    res["bev/model/confusion"] = _confusion(pred, gt, k + 1)[:k, :k]
-    res["bev/copy/confusion"] = _confusion(batch.bev_t.astype(jnp.int32), gt, k + 1)[:k, :k]
-    res["bev/other_tokens/confusion"] = _confusion(jnp.argmax(other_bev, axis=-1), gt, k + 1)[:k, :k]
+    res["bev/model/confusion"] = confusion(pred, gt, k + 1)[:k, :k]
+    res["bev/copy/confusion"] = confusion(batch.bev_t.astype(jnp.int32), gt, k + 1)[:k, :k]
+    res["bev/other_tokens/confusion"] = confusion(jnp.argmax(other_bev, axis=-1), gt, k + 1)[:k, :k]
   if c.decouple:
     res["action"] = out["action"]
   return res
 
 
-def _miou(conf: np.ndarray) -> tuple[float, float, list[float]]:
+def miou(conf: np.ndarray) -> tuple[float, float, list[float]]:
+  """Confusion [C, C] -> (mean IoU over classes present, pixel accuracy, IoU per class (nan if absent))."""
   tp = np.diag(conf)
   union = conf.sum(0) + conf.sum(1) - tp
   iou = np.where(union > 0, tp / np.maximum(union, 1), np.nan)
@@ -131,8 +133,8 @@ def evaluate(tok: dt.Tokenizer, params: Any, clips: Any, cfg: Any) -> dict[str, 
   if c.bev_branch:
     bev = {}
     for name in ("model", "copy", "other_tokens"):
-      miou, acc, per_class = _miou(np.asarray(sums[f"bev/{name}/confusion"]))
-      bev[name] = {"miou": miou, "pixel_accuracy": acc,
+      m_iou, acc, per_class = miou(np.asarray(sums[f"bev/{name}/confusion"]))
+      bev[name] = {"miou": m_iou, "pixel_accuracy": acc,
                    "iou_per_class": dict(zip(schema.BEV_CLASSES, per_class))}
     bev["miou_gain"] = bev["model"]["miou"] - bev["copy"]["miou"]
     bev["token_miou_gain"] = bev["model"]["miou"] - bev["other_tokens"]["miou"]
