@@ -45,7 +45,9 @@ def forward_flops(c: dt.TokenizerConfig) -> dict[str, int]:
   np_, nd, nb = c.num_patches, c.num_dec_patches, c.num_bev_patches
   pix, dpix, bpix = c.patch_size**2 * 3, c.img_dec_patch**2 * 3, c.bev_patch_size**2 * c.num_bev_classes
   out = {
-      "encoder": 2 * (2 * np_) * pix * d + _transformer_flops(2 * np_ + n, d, c.mlp_dim, c.enc_layers)
+      # Either fusion embeds 2S patches' pixels; "tubelet" runs the transformer over S of them.
+      "encoder": 2 * (2 * np_) * pix * d + _transformer_flops(c.num_enc_patches + n, d, c.mlp_dim,
+                                                              c.enc_layers)
                  + 2 * n * d * v,
       "vq": 2 * n * v * (c.m_ego if c.decouple else c.vocab_size) * (1 if not c.decouple else 1),
   }

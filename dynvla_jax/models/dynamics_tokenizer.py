@@ -72,6 +72,12 @@ class TokenizerConfig:
   bev_size: tuple[int, int] = (64, 64)  # (Hb, Wb) of the BEV class maps
   num_bev_classes: int = 6  # schema.NUM_BEV_CLASSES
   patch_size: int = 8  # image patch side P of the encoder
+  # How E_dyn sees the two frames. "sequence" is the paper's [x_t, x_{t+1}, Q_ego, Q_env]: 2S patch
+  # tokens, frame t and t+1 told apart by their position embeddings, so any comparison of the frames has
+  # to be learned by attention. "tubelet" stacks each patch location's two frames along the channels
+  # (VideoMAE's two-frame tubelets): S tokens of 2*P*P*3 values, whose linear embedding can take the
+  # frame difference directly, and half the encoder sequence.
+  frame_fusion: str = "sequence"
   # Image patch side of the image decoder (0 = patch_size). The decoder's head maps one token to P*P*3
   # pixels: with P = 16 at width 192 it cannot re-draw shifted texture, so a finer decoder patch buys
   # reconstruction detail while the encoder keeps coarse, cheap patches for the dynamics.
@@ -140,6 +146,8 @@ class TokenizerConfig:
     _check(len(self.action_mean) == 3, "action_mean", "three floats", self.action_mean)
     _check(self.dtype in ("float32", "bfloat16"), "dtype", "'float32' or 'bfloat16'", self.dtype)
     _check(self.quantizer in ("vq", "fsq"), "quantizer", "'vq' or 'fsq'", self.quantizer)
+    _check(self.frame_fusion in ("sequence", "tubelet"), "frame_fusion", "'sequence' or 'tubelet'",
+           self.frame_fusion)
     if self.quantizer == "fsq":
       _check(isinstance(self.fsq_levels, tuple) and len(self.fsq_levels) >= 1
              and all(isinstance(v, int) and v >= 2 for v in self.fsq_levels), "fsq_levels",
@@ -162,6 +170,11 @@ class TokenizerConfig:
   @property
   def num_patches(self) -> int:
     return (self.image_size[0] // self.patch_size) * (self.image_size[1] // self.patch_size)
+
+  @property
+  def num_enc_patches(self) -> int:
+    """Patch tokens in the encoder's sequence: 2S for "sequence", S for "tubelet"."""
+    return self.num_patches * (2 if self.frame_fusion == "sequence" else 1)
 
   @property
   def img_dec_patch(self) -> int:
@@ -275,9 +288,10 @@ class DynamicsTokenizer(nn.Module):
     tr = functools.partial(layers.Transformer, num_heads=c.num_heads, mlp_dim=c.mlp_dim, dtype=dt,
                            remat=c.remat)
     # Encoder E_dyn over [x_t, x_{t+1}, Q_ego, Q_env]. Frame t and t+1 get distinct position
-    # embeddings: the order of the two frames is what gives the dynamics a direction.
+    # embeddings (or, fused as tubelets, distinct input channels): the order of the two frames is what
+    # gives the dynamics a direction.
     self.enc_embed = nn.Dense(c.hidden, dtype=dt, name="enc_embed")
-    self.enc_pos = layers.PosEmbed(2 * c.num_patches, name="enc_pos")
+    self.enc_pos = layers.PosEmbed(c.num_enc_patches, name="enc_pos")
     if c.decouple:
       self.q_ego = self.param("q_ego", nn.initializers.normal(0.02), (c.n_ego, c.hidden))
       self.q_env = self.param("q_env", nn.initializers.normal(0.02), (c.n_env, c.hidden))
@@ -321,8 +335,12 @@ class DynamicsTokenizer(nn.Module):
     c = self.config
     check_images(obs_t, "O_t", c.image_size)
     check_images(obs_t1, "O_t1", c.image_size)
-    x = jnp.concatenate([layers.patchify(image_to_float(obs_t), c.patch_size),
-                         layers.patchify(image_to_float(obs_t1), c.patch_size)], axis=1)  # [B, 2S, P*P*3]
+    x_t = layers.patchify(image_to_float(obs_t), c.patch_size)  # [B, S, P*P*3]
+    x_t1 = layers.patchify(image_to_float(obs_t1), c.patch_size)
+    if c.frame_fusion == "sequence":
+      x = jnp.concatenate([x_t, x_t1], axis=1)  # [B, 2S, P*P*3]
+    else:
+      x = jnp.concatenate([x_t, x_t1], axis=2)  # [B, S, 2*P*P*3]
     x = self.enc_pos(self.enc_embed(x.astype(c.dtype)))
     q = jnp.concatenate([self.q_ego, self.q_env]) if c.decouple else self.queries
     q = jnp.broadcast_to(q.astype(x.dtype)[None], (x.shape[0],) + q.shape)
@@ -393,9 +411,13 @@ class DynamicsTokenizer(nn.Module):
     return image, bev
 
   # Training forward ---------------------------------------------------------------------------------
-  def __call__(self, obs_t: jax.Array, obs_t1: jax.Array, bev_t: jax.Array
+  def __call__(self, obs_t: jax.Array, obs_t1: jax.Array, bev_t: jax.Array, quantize: Any = True
                ) -> tuple[dict[str, jax.Array], dict[str, Any]]:
     """The whole tokenizer on a frame pair.
+
+    ``quantize``: a bool, or a traced bool scalar (one compiled step either way). False feeds the
+    decoders and the action head the continuous e_t instead of z_t and zeroes the VQ loss (the stage's
+    ``codebook.quantize_after`` warm-up); the tokens are still those e_t would be quantized to.
 
     Returns:
       out: ``image`` [B, H, W, 3] (if the image branch is on), ``bev_logits`` [B, Hb, Wb, C] (if the BEV
@@ -407,6 +429,10 @@ class DynamicsTokenizer(nn.Module):
     _same_batch(O_t=obs_t, O_t1=obs_t1, BEV_t=bev_t)
     e = self.encode_continuous(obs_t, obs_t1)
     z, tokens, vq_aux = self.quantize(e)
+    vq_loss = sum(a["loss"] for a in vq_aux.values())
+    if quantize is not True:
+      z = jnp.where(quantize, z, e)
+      vq_loss = jnp.where(quantize, vq_loss, 0.0)
     out = {}
     if c.image_branch:
       out["image"] = self.decode_image(obs_t, z)
@@ -414,7 +440,7 @@ class DynamicsTokenizer(nn.Module):
       out["bev_logits"] = self.decode_bev(bev_t, z)
     if c.decouple:
       out["action"] = self.predict_action(z)
-    aux = {"tokens": tokens, "e": e, "vq": vq_aux, "vq_loss": sum(a["loss"] for a in vq_aux.values())}
+    aux = {"tokens": tokens, "e": e, "vq": vq_aux, "vq_loss": vq_loss}
     return out, aux
 
 
@@ -442,10 +468,10 @@ class Tokenizer:
     """Fresh parameters (jitted; the train loop initialises through ``train.state`` with shardings)."""
     return _init_jit(self.module, rng)
 
-  def apply(self, params: Params, obs_t: jax.Array, obs_t1: jax.Array, bev_t: jax.Array
-            ) -> tuple[dict[str, jax.Array], dict[str, Any]]:
+  def apply(self, params: Params, obs_t: jax.Array, obs_t1: jax.Array, bev_t: jax.Array,
+            quantize: Any = True) -> tuple[dict[str, jax.Array], dict[str, Any]]:
     """The training forward ``DynamicsTokenizer.__call__`` (traceable; checks shapes and dtypes)."""
-    return self.module.apply({"params": params}, obs_t, obs_t1, bev_t)
+    return self.module.apply({"params": params}, obs_t, obs_t1, bev_t, quantize)
 
   def encode(self, params: Params, obs_t: jax.Array, obs_t1: jax.Array) -> jax.Array:
     """(O_t, O_{t+1}) uint8 [B, H, W, 3] -> dynamics tokens int32 [B, N_ego + N_env]."""

@@ -90,6 +90,13 @@ class CodebookConfig:
   restart: bool = False  # re-seed codes whose usage EMA < restart_threshold / M
   restart_every: int = 200  # steps between restart checks
   restart_threshold: float = 0.01  # fraction of uniform usage under which a code counts as dead
+  # Steps of a quantizer-free warm-up (0 = quantize from the first step, as the paper). For the first
+  # quantize_after steps the decoders and the action head read the continuous e_t and there is no VQ
+  # loss; after step quantize_after the codebooks are re-initialised from that step's encoder outputs
+  # (as ``init="data"``) and training goes on with the quantizer. The codes then start where an encoder
+  # that already separates the motions puts its outputs, instead of around the input-independent
+  # outputs of an untrained one.
+  quantize_after: int = 0
 
   def __post_init__(self):
     if not 0.0 <= self.usage_decay < 1.0:
@@ -100,6 +107,8 @@ class CodebookConfig:
       raise ValueError(f"CodebookConfig.init_pairs: expected an int >= 1, got {self.init_pairs!r}")
     if self.restart_every < 1:
       raise ValueError(f"CodebookConfig.restart_every: expected an int >= 1, got {self.restart_every!r}")
+    if self.quantize_after < 0:
+      raise ValueError(f"CodebookConfig.quantize_after: expected an int >= 0, got {self.quantize_after!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -466,6 +475,37 @@ def compute_losses(cfg: TokenizerStageConfig, out: dict[str, jax.Array], aux: di
   return total, terms
 
 
+def _codes_from(pool: jax.Array, size: int, rng: jax.Array) -> jax.Array:
+  """``size`` distinct rows of ``pool`` [P, V] (with replacement if P < size) plus 1% of its spread as noise."""
+  k_pick, k_noise = jax.random.split(rng)
+  if pool.shape[0] >= size:
+    pick = jax.random.permutation(k_pick, pool.shape[0])[:size]
+  else:
+    pick = jax.random.randint(k_pick, (size,), 0, pool.shape[0])
+  spread = jnp.std(pool, axis=0, keepdims=True)
+  return pool[pick] + 0.01 * spread * jax.random.normal(k_noise, (size, pool.shape[1]))
+
+
+def _set_codebooks(model_cfg: dt.TokenizerConfig, params: Any, pools: dict[str, jax.Array],
+                   rng: jax.Array) -> Any:
+  """Every codebook set from its pool of encoder outputs {name: [P, V]}; FSQ params are returned as they are."""
+  if model_cfg.quantizer == "fsq":
+    return params
+  params = dict(params)
+  for i, (name, size) in enumerate(model_cfg.codebooks.items()):
+    key = f"vq_{name}"
+    codes = _codes_from(pools[name].reshape(-1, model_cfg.d_vq), size, jax.random.fold_in(rng, i))
+    params[key] = {**params[key], "codebook": codes.astype(params[key]["codebook"].dtype)}
+  return params
+
+
+def _pools(model_cfg: dt.TokenizerConfig, e: jax.Array) -> dict[str, jax.Array]:
+  """Continuous dynamics e [B, N, V] -> {codebook name: its slots' vectors [B * N_slots, V]}."""
+  n_ego = model_cfg.n_ego
+  pools = {"ego": e[:, :n_ego], "env": e[:, n_ego:]} if model_cfg.decouple else {"joint": e}
+  return {k: v.reshape(-1, v.shape[-1]) for k, v in pools.items()}
+
+
 def data_init_codebooks(model_cfg: dt.TokenizerConfig, params: Any, batch: TokenizerBatch,
                         rng: jax.Array) -> Any:
   """Codebooks set to distinct encoder outputs of ``batch`` (plus 1% noise), one draw per codebook.
@@ -476,22 +516,7 @@ def data_init_codebooks(model_cfg: dt.TokenizerConfig, params: Any, batch: Token
     return params
   e = dt.DynamicsTokenizer(model_cfg).apply({"params": params}, batch.obs_t, batch.obs_t1,
                                            method=dt.DynamicsTokenizer.encode_continuous)
-  n_ego = model_cfg.n_ego
-  pools = {"ego": e[:, :n_ego], "env": e[:, n_ego:]} if model_cfg.decouple else {"joint": e}
-  params = dict(params)
-  for i, (name, size) in enumerate(model_cfg.codebooks.items()):
-    pool = pools[name].reshape(-1, model_cfg.d_vq)
-    k_pick, k_noise = jax.random.split(jax.random.fold_in(rng, i))
-    if pool.shape[0] >= size:
-      pick = jax.random.permutation(k_pick, pool.shape[0])[:size]
-    else:
-      pick = jax.random.randint(k_pick, (size,), 0, pool.shape[0])
-    spread = jnp.std(pool, axis=0, keepdims=True)
-    codes = pool[pick] + 0.01 * spread * jax.random.normal(k_noise, (size, model_cfg.d_vq))
-    key = f"vq_{name}"
-    params[key] = {**params[key], "codebook": codes.astype(params[key]["codebook"].dtype)}
-  return params
-  return params
+  return _set_codebooks(model_cfg, params, _pools(model_cfg, e), rng)
 
 
 def make_task(cfg: TokenizerStageConfig, train: Clips, lpips_params: Any = None) -> loop.Task:
@@ -508,6 +533,10 @@ def make_task(cfg: TokenizerStageConfig, train: Clips, lpips_params: Any = None)
   model = dt.DynamicsTokenizer(cfg.model)
   tok = dt.Tokenizer(cfg.model)
   books = cfg.model.codebooks
+  warmup = cfg.codebook.quantize_after > 0
+
+  def uniform_usage():
+    return {name: jnp.full((size,), 1.0 / size, jnp.float32) for name, size in books.items()}
   check_batch(train.pairs(np.arange(min(2, len(train))), train.pair_offsets[:1].repeat(min(2, len(train)))),
               cfg.model)
 
@@ -518,21 +547,24 @@ def make_task(cfg: TokenizerStageConfig, train: Clips, lpips_params: Any = None)
     params = model.init(k_model, *tok.dummy_inputs())["params"]
     if "codes" in inputs:
       params = data_init_codebooks(cfg.model, params, inputs["codes"], k_codes)
-    usage = {name: jnp.full((size,), 1.0 / size, jnp.float32) for name, size in books.items()}
-    extra = {"usage": usage}
+    extra = {"usage": uniform_usage()}
+    if warmup:
+      extra["quantize"] = jnp.zeros((), bool)  # set by post_update after codebook.quantize_after steps
     if "lpips" in inputs:
       extra["lpips"] = inputs["lpips"]  # frozen: no gradient reaches extra, and the loss passes it on
     return params, extra
 
   def loss_fn(params, extra, batch, rng):
     del rng  # the tokenizer is deterministic (no dropout)
-    out, aux = model.apply({"params": params}, batch.obs_t, batch.obs_t1, batch.bev_t)
-    perceptual_fn, kept = None, {}
+    quantize = extra["quantize"] if warmup else True
+    out, aux = model.apply({"params": params}, batch.obs_t, batch.obs_t1, batch.bev_t, quantize)
+    perceptual_fn = None
+    kept = {"quantize": extra["quantize"]} if warmup else {}
     if lpips_params is not None:
       if "lpips" not in extra:
         raise ValueError("tokenizer task: loss.perceptual_kind='lpips' needs the LPIPS weights in the train "
                          "state: initialise with task.init(rng, task.init_batch())")
-      kept = {"lpips": extra["lpips"]}
+      kept["lpips"] = extra["lpips"]
       perceptual_fn = functools.partial(lpips_lib.lpips, extra["lpips"])
     total, terms = compute_losses(cfg, out, aux, batch, perceptual_fn)
     metrics = dict(terms)
@@ -541,34 +573,50 @@ def make_task(cfg: TokenizerStageConfig, train: Clips, lpips_params: Any = None)
       metrics[f"vq/{name}/counts"] = a["counts"]
       metrics[f"vq/{name}/batch_perplexity"] = a["perplexity"]
       usage[name] = vq_lib.update_usage_ema(extra["usage"][name], a["counts"], cfg.codebook.usage_decay)
-    n_ego = cfg.model.n_ego
-    e = aux["e"]
-    pools = {"ego": e[:, :n_ego], "env": e[:, n_ego:]} if cfg.model.decouple else {"joint": e}
     return total, {"metrics": metrics, "extra": {"usage": usage, **kept},
-                   "vq_inputs": {k: v.reshape(-1, v.shape[-1]) for k, v in pools.items()}}
+                   "vq_inputs": _pools(cfg.model, aux["e"])}
+
+  def start_quantizing(state, aux, rng):
+    # After quantize_after steps: codes from this step's encoder outputs, usage reset, quantizer on.
+    def switch(state):
+      params = _set_codebooks(cfg.model, state.params, jax.lax.stop_gradient(aux["vq_inputs"]), rng)
+      return state.replace(params=params, extra={**state.extra, "usage": uniform_usage(),
+                                                 "quantize": jnp.ones((), bool)})
+
+    return jax.lax.cond(state.step == cfg.codebook.quantize_after, switch, lambda s: s, state)
+
+  def restart_dead(state, aux, rng):
+    def restart(params_usage):
+      params, usage = params_usage
+      usage, n_restarted = dict(usage), {}
+      for i, name in enumerate(books):
+        key = f"vq_{name}"
+        book, u, n = vq_lib.restart_dead_codes(params[key]["codebook"], usage[name],
+                                               jax.lax.stop_gradient(aux["vq_inputs"][name]),
+                                               jax.random.fold_in(rng, i), cfg.codebook.restart_threshold)
+        params = {**params, key: {**params[key], "codebook": book}}
+        usage[name], n_restarted[name] = u, n
+      return (params, usage), n_restarted
+
+    def keep(params_usage):
+      return params_usage, {name: jnp.zeros((), jnp.int32) for name in books}
+
+    due = state.step % cfg.codebook.restart_every == 0
+    if warmup:
+      due = due & state.extra["quantize"]
+    (params, usage), n = jax.lax.cond(due, restart, keep, (state.params, state.extra["usage"]))
+    state = state.replace(params=params, extra={**state.extra, "usage": usage})
+    return state, {f"vq/{name}/restarted": v for name, v in n.items()}
 
   post_update = None
-  if cfg.codebook.restart:
+  if warmup or cfg.codebook.restart:
     def post_update(state, aux, rng):
-      def restart(params_usage):
-        params, usage = params_usage
-        usage, n_restarted = dict(usage), {}
-        for i, name in enumerate(books):
-          key = f"vq_{name}"
-          book, u, n = vq_lib.restart_dead_codes(params[key]["codebook"], usage[name],
-                                                 jax.lax.stop_gradient(aux["vq_inputs"][name]),
-                                                 jax.random.fold_in(rng, i), cfg.codebook.restart_threshold)
-          params = {**params, key: {**params[key], "codebook": book}}
-          usage[name], n_restarted[name] = u, n
-        return (params, usage), n_restarted
-
-      def keep(params_usage):
-        return params_usage, {name: jnp.zeros((), jnp.int32) for name in books}
-
-      due = state.step % cfg.codebook.restart_every == 0
-      (params, usage), n = jax.lax.cond(due, restart, keep, (state.params, state.extra["usage"]))
-      state = state.replace(params=params, extra={**state.extra, "usage": usage})
-      return state, {f"vq/{name}/restarted": v for name, v in n.items()}
+      metrics = {}
+      if warmup:
+        state = start_quantizing(state, aux, jax.random.fold_in(rng, 1))
+      if cfg.codebook.restart:
+        state, metrics = restart_dead(state, aux, rng)
+      return state, metrics
 
   def summarize(row: dict[str, Any]) -> dict[str, Any]:
     out = {}

@@ -24,7 +24,8 @@ def default():
 
 
 @pytest.mark.parametrize("switch", [{}, {"decouple": False}, {"image_branch": False}, {"bev_branch": False},
-                                    {"n_ego": 2, "n_env": 6, "m_ego": 8, "m_env": 32}, {"dec_patch_size": 4}])
+                                    {"n_ego": 2, "n_env": 6, "m_ego": 8, "m_env": 32}, {"dec_patch_size": 4},
+                                    {"frame_fusion": "tubelet"}])
 def test_shapes_for_each_ablation(switch):
   # Shapes by tracing only (jax.eval_shape): no compilation, so every switch costs milliseconds.
   cfg = dt.TokenizerConfig(**{**TINY, **switch})
@@ -51,6 +52,11 @@ def test_shapes_for_each_ablation(switch):
   assert aux["tokens"].shape == (3, cfg.num_tokens)
   assert ("action_fc1" in params) == cfg.decouple and ("vq_joint" in params) == (not cfg.decouple)
   assert ("img_decoder" in params) == cfg.image_branch and ("bev_decoder" in params) == cfg.bev_branch
+  # The encoder sees 2S patches of one frame (sequence) or S patches of both frames' channels (tubelet).
+  s, pix = cfg.num_patches, 8 * 8 * 3
+  tubelet = cfg.frame_fusion == "tubelet"
+  assert params["enc_pos"]["pos_embedding"].shape == ((s if tubelet else 2 * s), cfg.hidden)
+  assert params["enc_embed"]["kernel"].shape == ((2 * pix if tubelet else pix), cfg.hidden)
 
 
 def test_token_ranges_with_and_without_decoupling(default):
@@ -78,6 +84,27 @@ def test_fsq_tokens_decode_to_the_values_the_forward_pass_used():
   low, high = cfg.token_range()
   assert np.all((np.asarray(tokens) >= low) & (np.asarray(tokens) < high))
   np.testing.assert_allclose(z_again, z, atol=1e-5)  # transfer (decode of given ids) sees the same z
+
+
+def test_unquantized_forward_feeds_the_heads_the_continuous_dynamics(default):
+  # quantize=False (the stage's quantizer-free warm-up, a traced flag): the action head reads e_t, not
+  # its codes, the VQ loss is zero, and the tokens are still e_t's nearest codes.
+  tok, params = default
+  o_t, o_t1, bev = _inputs()
+  m = tok.module
+
+  @jax.jit
+  def run(p, flag):
+    e = m.apply({"params": p}, o_t, o_t1, method=m.encode_continuous)
+    out, aux = tok.apply(p, o_t, o_t1, bev, flag)
+    return m.apply({"params": p}, e, method=m.predict_action), out["action"], aux["vq_loss"], aux["tokens"]
+
+  direct, action, vq_loss, tokens = run(params, jnp.asarray(False))
+  np.testing.assert_allclose(action, direct, rtol=1e-5, atol=1e-5)
+  assert float(vq_loss) == 0.0
+  _, action_q, vq_loss_q, tokens_q = run(params, jnp.asarray(True))
+  assert float(vq_loss_q) > 0.0 and not np.allclose(action_q, direct, atol=1e-4)
+  np.testing.assert_array_equal(tokens, tokens_q)
 
 
 def test_untrained_decoders_copy_the_current_frame(default):
@@ -147,7 +174,7 @@ def test_bad_inputs_raise_value_error(default, case, match):
 
 @pytest.mark.parametrize("field, value", [("patch_size", 5), ("num_heads", 3), ("image_branch", None),
                                           ("dtype", "float16"), ("m_ego", 0), ("quantizer", "rvq"),
-                                          ("fsq_levels", (4, 4, 2))])
+                                          ("fsq_levels", (4, 4, 2)), ("frame_fusion", "stack")])
 def test_invalid_configs_raise(field, value):
   kw = {**TINY, field: value}
   if field == "image_branch":
