@@ -167,6 +167,10 @@ class TokenizerStageConfig:
     if want != got:
       raise ValueError(f"TokenizerStageConfig.model: expected (image_size, bev_size, num_bev_classes) = "
                        f"{want} of world preset {self.data.world_preset!r}, got {got}")
+    if self.codebook.quantize_after >= self.loop.steps:
+      raise ValueError(f"TokenizerStageConfig.codebook.quantize_after: expected an int < loop.steps = "
+                       f"{self.loop.steps} (the quantizer-free warm-up must end before the run does; 0 "
+                       f"quantizes from the first step), got {self.codebook.quantize_after}")
     if self.codebook.restart and self.model.quantizer == "fsq":
       raise ValueError("TokenizerStageConfig.codebook.restart: expected False with model.quantizer='fsq' "
                        "(FSQ codes are a fixed grid: there are no learned codes to re-seed), got True")
@@ -202,9 +206,15 @@ def _small() -> TokenizerStageConfig:
   # coarse), image decoder on 8-pixel patches (its head re-draws P x P pixels from one 192-wide token,
   # and at P = 16 it cannot re-draw shifted texture: +0.8 dB over copy vs. +1.2 dB at P = 8 in equal
   # steps here). Batch 16: more updates for the same compute beat batch 32 in a fixed budget.
+  # Half the steps without the quantizer (codebook.quantize_after): with the paper's quantize-from-step-0
+  # the codebooks collapse to 27 / 64 ego and 10 / 64 env codes at this budget and the ego tokens hold
+  # little of the motion (action dx RMSE 2.90 m vs 3.41 for the mean); after the warm-up 57 / 64 and
+  # 33 / 64 codes stay in use and dx RMSE is 2.42 m (the unquantized encoder's bound: 2.28). README,
+  # "Where the dynamics are lost". ``codebook.quantize_after=0`` is the paper's recipe.
   return TokenizerStageConfig(
       model=_model_for_world("small", patch_size=16, dec_patch_size=8, bev_patch_size=16, **dt.VARIANTS["S"]),
       data=DataConfig(world_preset="small", train_pool=1024, val_size=256),
+      codebook=CodebookConfig(quantize_after=800),
       optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
       loop=config_lib.LoopConfig(steps=1600, batch_size=16, log_every=50, ckpt_every=400))
 

@@ -115,3 +115,10 @@ def test_dead_code_restart_and_simvq_codes_are_exclusive():
   with pytest.raises(ValueError, match=r"codebook.restart: expected False with model.vq_linear=True"):
     config_lib.parse_cli(["--workdir", "/tmp/x", "codebook.restart=true", "model.vq_linear=true"],
                          stage.PRESETS)
+
+
+def test_a_warmup_longer_than_the_run_is_refused():
+  # small quantizes after 800 steps: a shorter run would never train its codebooks.
+  assert stage.get_config("small").codebook.quantize_after == 800
+  with pytest.raises(ValueError, match=r"codebook.quantize_after: expected an int < loop.steps = 400"):
+    config_lib.parse_cli(["--workdir", "/tmp/x", "--preset", "small", "--steps", "400"], stage.PRESETS)
