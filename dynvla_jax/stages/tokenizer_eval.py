@@ -333,6 +333,11 @@ def codes_figure(workdir: str, path: str, compare: tuple[str, ...] = ()) -> list
       size = cfg["model"]["m_ego"] + cfg["model"]["m_env"] if name == "joint" else cfg["model"][f"m_{name}"]
       steps, vals = zip(*pts)
       ax.plot(steps, vals, label=f"{os.path.basename(d)} ({tag}): {name} / {size}")
+    start = cfg.get("codebook", {}).get("quantize_after", 0)
+    if start:  # before it the counts are the lookups of codes nothing trains yet
+      ax.axvline(start, color="gray", ls="--", lw=1)
+      ax.annotate(f"{os.path.basename(d)}: quantizer on", (start, 0.97), xycoords=("data", "axes fraction"),
+                  ha="right", va="top", fontsize=7, color="gray", rotation=90)
   ax.set_xlabel("train step")
   ax.set_ylabel("active codes (used in the log interval)")
   ax.set_title("Codebook usage during training")
