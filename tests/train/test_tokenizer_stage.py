@@ -61,12 +61,12 @@ def test_main_trains_evaluates_plots_and_resumes(tmp_path):
 
 
 @pytest.mark.parametrize("switch", [{"decouple": "false", "restart": "true", "restart_every": "1",
-                                     "restart_threshold": "1.0", "quantize_after": "3"}])
+                                     "restart_threshold": "1.0", "quantize_after": "1"}])
 def test_resume_gives_identical_tokenizer_losses(tmp_path, switch):
-  # Decoupling off, a quantizer-free warm-up of 3 steps (the switch to the quantizer, with its data
-  # re-init of the codes, happens after the resume at step 2) and dead-code restarts on once quantizing
-  # (threshold 1.0: every code under uniform usage is re-seeded every step): the exactness claim then
-  # covers the switch's and the restart path's randomness too.
+  # Decoupling off, a quantizer-free first step (then the switch to the quantizer, with its data re-init
+  # of the codes; the resumed run must restore the switched state) and dead-code restarts on once
+  # quantizing (threshold 1.0: every code under uniform usage is re-seeded every step): the exactness
+  # claim then covers the switch's and the restart path's randomness too.
   cfg4, cfg2 = _config(4, **switch), _config(2, **switch)
   train = stage.load_clips(cfg4, "train", 12, str(tmp_path / "data"))
   a, b = str(tmp_path / "a"), str(tmp_path / "b")
@@ -78,9 +78,9 @@ def test_resume_gives_identical_tokenizer_losses(tmp_path, switch):
   lb = [r["loss"] for r in metrics.read(os.path.join(b, metrics.METRICS_FILE))]
   assert len(la) == 4 and la == lb  # exact equality of every step's loss
   rows = metrics.read(os.path.join(a, metrics.METRICS_FILE))
-  assert [r["loss/vq"] == 0.0 for r in rows] == [True, True, True, False]  # no VQ loss before the switch
+  assert [r["loss/vq"] == 0.0 for r in rows] == [True, False, False, False]  # no VQ loss before the switch
   # No restart before the switch, nor at it (the fresh codes have uniform usage), then every step.
-  assert [r["vq/joint/restarted"] > 0 for r in rows] == [False, False, False, True]
+  assert [r["vq/joint/restarted"] > 0 for r in rows] == [False, True, True, True]
   row = ra.rows[-1]
   assert "codes/joint_active" in row and "loss/act" not in row
 
