@@ -7,7 +7,10 @@ For each horizon K (default 0 and 2) it times, after compilation:
     ``--reps`` contexts;
   * batched throughput (plans / s) at ``--batch`` contexts per call;
   * the same batch-1 decode without a KV cache (the whole sequence re-run for every token), and the
-    speed-up of the cache.
+    speed-up of the cache;
+  * the parts of the batch-1 latency: the prefill alone, the cost of one decoded token (the slope of
+    a fixed-length decode loop) and the bytes of weights each decoded token reads (at batch 1 a
+    step is a chain of matrix-vector products, bound by reading those weights, not by FLOPs).
 Given trained SFT workdirs (``--workdirs``, one per K, e.g. the ``--cot none`` and ``--cot dynamics``
 runs) the policies are the trained ones, fed the world's test contexts, so sequence lengths are the
 real ones; without them the
@@ -77,6 +80,41 @@ def _test_observations(preset: str, n: int, world_cache_dir: str) -> planner_lib
   return planner_lib.Observation.from_sample(dataset.WorldDataset(w, world_cache_dir or None).batch("test", 0, n))
 
 
+def _breakdown(p: planner_lib.Planner, obs: planner_lib.Observation, reps: int) -> tuple[float, float]:
+  """(prefill ms, ms per decoded token) at batch 1: the prefill alone, and the slope of a fixed
+  number of ``Policy.step`` calls (greedy, in one compiled loop) between 4 and 20 tokens."""
+  model = policy_lib.Policy(p.config)
+  images, ego = jnp.asarray(obs.images), jnp.asarray(obs.ego_state)
+  txt = planner_lib.text_ids(p.vocab, jnp.asarray(obs.instruction))
+  prefill = jax.jit(lambda params: model.apply({"params": params}, images, txt, ego,
+                                               method=policy_lib.Policy.prefill))
+
+  def steps(n):
+    @jax.jit
+    def run(params):
+      logits, cache = model.apply({"params": params}, images, txt, ego, method=policy_lib.Policy.prefill)
+
+      def body(i, carry):
+        logits, cache = carry
+        token = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+        return model.apply({"params": params}, token, i, cache, method=policy_lib.Policy.step)
+      return jax.lax.fori_loop(0, n, body, (logits, cache))
+    return run
+
+  pre = float(np.median(_time(lambda i: prefill(p.params), reps)))
+  short, long = steps(4), steps(20)
+  t_short = float(np.median(_time(lambda i: short(p.params), reps)))
+  t_long = float(np.median(_time(lambda i: long(p.params), reps)))
+  return pre * 1e3, (t_long - t_short) / 16 * 1e3
+
+
+def _weight_bytes(p: planner_lib.Planner) -> int:
+  """Bytes of the matmul weights one decode step reads (every block and the head; embeddings are gathered)."""
+  leaves = jax.tree_util.tree_leaves_with_path(p.params)
+  keep = [x for path, x in leaves if any(getattr(k, "key", "").startswith(("block", "head")) for k in path)]
+  return int(sum(x.size * x.dtype.itemsize for x in keep))
+
+
 def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observation | None = None
           ) -> dict[str, float]:
   obs = obs if obs is not None else _observations(p, max(reps, batch))
@@ -98,10 +136,13 @@ def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observ
                      jax.random.key(0))
 
   rec = _time(one_recompute, max(3, reps // 2))
+  prefill_ms, token_ms = _breakdown(p, _take(obs, [0]), reps)
   return {"latency_ms_batch1": float(np.median(lat) * 1e3),
           "throughput_plans_per_s": float(batch / np.median(thr)),
           "recompute_latency_ms_batch1": float(np.median(rec) * 1e3),
           "kv_cache_speedup": float(np.median(rec) / np.median(lat)),
+          "prefill_ms_batch1": prefill_ms, "decode_ms_per_token_batch1": token_ms,
+          "weight_mbytes_per_token": _weight_bytes(p) / 1e6,
           "mean_generated_tokens": float(np.mean(lengths)), "prefix_len": p.config.prefix_len,
           "max_len": p.vocab.max_len}
 

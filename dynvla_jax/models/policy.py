@@ -14,7 +14,7 @@ the BOS position predicts y_0 and the output at y_i predicts y_{i+1}.
 
 Because no prefix position ever attends to a target, the prefix keys / values do not depend on what
 is generated: ``prefill`` computes them once (and a GRPO group shares them), then ``step`` appends one
-token at a time into a fixed-size cache [B, H, P + L, K] (``lax.dynamic_update_slice`` at a traced
+token at a time into a fixed-size cache [B H, P + L, K] (``lax.dynamic_update_slice`` at a traced
 index, so the whole decode loop is one compiled ``while_loop``).
 
 Letters: B batch, F frames, N patches per frame, P prefix length, L target length, S query length,
@@ -34,7 +34,7 @@ from dynvla_jax import checks
 from dynvla_jax.models import layers
 
 Params = Any
-Cache = tuple[tuple[jax.Array, jax.Array], ...]  # per layer (keys, values) [B, H, T, K]
+Cache = tuple[tuple[jax.Array, jax.Array], ...]  # per layer (keys, values) [B H, T, K]
 
 # Width, depth, heads, MLP width. "paper" is an EMU3-8B-sized decoder (Llama-style 8B: 4096 x 32).
 VARIANTS: dict[str, dict[str, int]] = {
@@ -120,27 +120,39 @@ class CachedAttention(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array, mask: jax.Array, cache: tuple[jax.Array, jax.Array] | None = None,
                index: jax.Array | None = None) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
-    """x [B, S, D], mask bool broadcastable to [B, S, T] -> (out [B, S, D], (keys, values) [B, H, T, K]).
+    """x [B, S, D], mask bool broadcastable to [B, S, T] -> (out [B, S, D], (keys, values) [B H, T, K]).
 
     Without ``cache`` the keys are this call's own (T = S). With it, this call's keys / values are
     written into the cache at ``index`` (an int scalar, traced) and the queries attend to the cache.
-    The cache is laid out [B, H, T, K] so that both attention matmuls read it with their batch
-    dimensions (B, H) leading: with [B, T, H, K] XLA transposes the whole cache every decode step
-    (measured: 7.5 ms per step at batch 32 on CPU, mostly that copy).
+    The cache is laid out [B H, T, K], batch and heads merged into the one batch dimension of both
+    attention matmuls: with [B, T, H, K] XLA transposes the whole cache every decode step (measured:
+    7.5 ms per step at batch 32 on CPU, mostly that copy), and with [B, H, T, K] at batch 1 it drops
+    the unit batch dimension for the matmul and then copies every layer's cache three times a step
+    instead of updating it in place (measured at `small`, batch 1: 0.54 ms per decoded token against
+    0.30 ms with [B H, T, K]). The teacher-forced path (no cache) keeps the [B, H, S, T] matmuls.
     """
     b, s, d = x.shape
     k_dim = d // self.num_heads
     qkv = nn.DenseGeneral((3, self.num_heads, k_dim), dtype=self.dtype,
                           kernel_init=nn.initializers.xavier_uniform(), name="qkv")(x)  # [B, S, 3, H, K]
     q, k, v = (jnp.swapaxes(qkv[:, :, j], 1, 2) for j in range(3))  # [B, H, S, K]
-    if cache is not None:
+    merge = lambda x: x.reshape((b * self.num_heads,) + x.shape[2:])  # noqa: E731  [B, H, ...] -> [B H, ...]
+    if cache is None:
+      logits = jnp.einsum("bhsk,bhtk->bhst", q, k)
+    else:
       ck, cv = cache
-      k = jax.lax.dynamic_update_slice(ck, k.astype(ck.dtype), (0, 0, index, 0))
-      v = jax.lax.dynamic_update_slice(cv, v.astype(cv.dtype), (0, 0, index, 0))
-    logits = jnp.einsum("bhsk,bhtk->bhst", q, k) / jnp.sqrt(k_dim).astype(q.dtype)
+      k = jax.lax.dynamic_update_slice(ck, merge(k).astype(ck.dtype), (0, index, 0))
+      v = jax.lax.dynamic_update_slice(cv, merge(v).astype(cv.dtype), (0, index, 0))
+      logits = jnp.einsum("nsk,ntk->nst", merge(q), k).reshape(b, self.num_heads, s, -1)
+    logits = logits / jnp.sqrt(k_dim).astype(q.dtype)
     logits = jnp.where(mask[:, None] if mask.ndim == 3 else mask, logits.astype(jnp.float32), -1e9)
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)  # fp32 softmax whatever the compute dtype
-    out = jnp.swapaxes(jnp.einsum("bhst,bhtk->bhsk", probs, v), 1, 2)  # [B, S, H, K]
+    if cache is None:
+      out = jnp.einsum("bhst,bhtk->bhsk", probs, v)
+      k, v = merge(k), merge(v)
+    else:
+      out = jnp.einsum("nst,ntk->nsk", merge(probs), v).reshape(b, self.num_heads, s, k_dim)
+    out = jnp.swapaxes(out, 1, 2)  # [B, S, H, K]
     out = nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, kernel_init=nn.initializers.xavier_uniform(),
                           name="out")(out)
     return out, (k, v)
@@ -226,7 +238,7 @@ class Policy(nn.Module):
     c = self.config
     x = self.embed_prefix(images, text, ego_state)
     mask = jnp.ones((1, c.prefix_len, c.prefix_len), bool)
-    pad = ((0, 0), (0, 0), (0, c.max_len), (0, 0))  # [B, H, T, K]: room for the targets along T
+    pad = ((0, 0), (0, c.max_len), (0, 0))  # [B H, T, K]: room for the targets along T
     cache = []
     for blk in self.blocks:
       x, (k, v) = blk(x, mask)
