@@ -16,6 +16,13 @@ runs) the policies are the trained ones, fed the world's test contexts, so seque
 real ones; without them the
 model is a freshly initialised one of the preset's size with constrained decoding (its action segment
 then runs until the FAST symbols are used up, so lengths are those of a random policy; reported).
+The K = 2 / K = 0 latency ratio is measured again in ``--rounds`` alternating rounds (each round times
+every horizon's batch-1 plans back to back, after one untimed warm-up plan per horizon and round), so
+both horizons see the same machine conditions: on a shared CPU whose speed drifts by tens of percent
+within a minute, the two separate measurements above can be taken at different speeds. The alternating
+ratio (median of all K = 2 plans over median of all K = 0 plans, with each round's own ratio) is the
+headline ``latency_ratio_k2_over_k0``; the ratio of the separate measurements is kept as
+``latency_ratio_sequential``.
 Prints one JSON object (also written to ``--out``). A benchmark, not a test.
 """
 
@@ -27,6 +34,7 @@ import json
 import platform
 import sys
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -147,6 +155,26 @@ def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observ
           "max_len": p.vocab.max_len}
 
 
+def alternating_latency(planners: dict[str, planner_lib.Planner], obs: planner_lib.Observation, reps: int,
+                        rounds: int) -> dict[str, Any]:
+  """Batch-1 plan latency (ms) of each planner in ``rounds`` alternating rounds of ``reps`` contexts."""
+  times: dict[str, list[float]] = {k: [] for k in planners}
+  per_round: list[dict[str, float]] = []
+  for _ in range(rounds):
+    this = {}
+    for name, p in planners.items():
+      jax.block_until_ready(p.plan(_take(obs, [0])).trajectory)  # warm-up: caches hold this planner again
+      t = []
+      for i in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(p.plan(_take(obs, [i])).trajectory)
+        t.append(time.perf_counter() - t0)
+      times[name] += t
+      this[name] = float(np.median(t) * 1e3)
+    per_round.append(this)
+  return {"latency_ms_batch1": {k: float(np.median(v) * 1e3) for k, v in times.items()}, "rounds": per_round}
+
+
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("--preset", default="small", help="SFT preset whose model size is timed (random init)")
@@ -155,23 +183,36 @@ def main(argv=None) -> int:
   ap.add_argument("--reps", type=int, default=20)
   ap.add_argument("--batch", type=int, default=64)
   ap.add_argument("--world-cache-dir", default="", help="world shard cache (test contexts for --workdirs)")
+  ap.add_argument("--rounds", type=int, default=5, help="alternating rounds of the K=2 / K=0 ratio (0: skip)")
   ap.add_argument("--out", default="", help="also write the JSON here")
   args = ap.parse_args(argv)
-  runs = {}
+  runs, planners = {}, {}
+  obs = None
   if args.workdirs:
     obs = _test_observations(args.preset, max(args.reps, args.batch), args.world_cache_dir)
     for wd in args.workdirs:
       p, _ = sft.load(wd)
       runs[f"K={p.vocab.horizon} ({wd})"] = bench(p, args.reps, args.batch, obs)
+      planners[f"K={p.vocab.horizon}"] = p
   else:
     for k in (int(x) for x in args.horizons.split(",")):
-      runs[f"K={k}"] = bench(random_planner(args.preset, k), args.reps, args.batch)
+      p = random_planner(args.preset, k)
+      runs[f"K={k}"] = bench(p, args.reps, args.batch)
+      planners[f"K={k}"] = p
   lat = {k.split(" ")[0]: v["latency_ms_batch1"] for k, v in runs.items()}
   out = {"benchmark": "policy_decoding", "preset": args.preset, "trained": bool(args.workdirs),
          "device": str(jax.devices()[0]), "machine": platform.processor() or platform.machine(),
          "runs": runs}
   if "K=0" in lat and "K=2" in lat:
-    out["latency_ratio_k2_over_k0"] = lat["K=2"] / lat["K=0"]
+    out["latency_ratio_sequential"] = lat["K=2"] / lat["K=0"]
+    out["latency_ratio_k2_over_k0"] = out["latency_ratio_sequential"]
+    if args.rounds > 0:
+      pair = {k: planners[k] for k in ("K=0", "K=2")}
+      alt = alternating_latency(pair, obs if obs is not None else _observations(pair["K=0"], args.reps),
+                                args.reps, args.rounds)
+      lat_alt = alt["latency_ms_batch1"]
+      out["alternating"] = {**alt, "round_ratios": [r["K=2"] / r["K=0"] for r in alt["rounds"]]}
+      out["latency_ratio_k2_over_k0"] = lat_alt["K=2"] / lat_alt["K=0"]
   text_out = json.dumps(out, indent=1)
   print(text_out)
   if args.out:

@@ -3,6 +3,7 @@
     python -m experiments.ablate --study horizon --preset small --workdir runs/small
     python -m experiments.ablate --study tokens|tokenizer|cot --preset small --workdir runs/small
     python -m experiments.ablate --study cot --preset tiny --workdir /tmp/pipe --runs sft_none sft_meta
+    python -m experiments.ablate --study seeds --preset small --workdir runs/small [--seeds 0 1 2]
 
 WORKDIR is a pipeline workdir (``python -m experiments.pipeline``): its tokenizer, FAST tokenizer, scene
 cache and SFT runs are reused and anything missing is trained. Writes WORKDIR/ablations/<study>.md and
@@ -23,9 +24,12 @@ def main(argv=None) -> int:
   ap.add_argument("--preset", default="small", choices=pipeline.PRESETS)
   ap.add_argument("--workdir", required=True, help="a pipeline workdir (shared runs are reused)")
   ap.add_argument("--runs", nargs="+", default=None, help="only these rows (run names)")
+  ap.add_argument("--seeds", nargs="+", type=int, default=None,
+                  help=f"policy-training seeds of --study seeds (default {' '.join(map(str, ablate.DEFAULT_SEEDS))})")
   ap.add_argument("overrides", nargs="*", help="stage.key=value")
   args = ap.parse_args(argv)
-  result = ablate.run(args.study, args.preset, args.workdir, overrides=args.overrides, only=args.runs)
+  result = ablate.run(args.study, args.preset, args.workdir, overrides=args.overrides, only=args.runs,
+                       seeds=args.seeds)
   print(result["table"])
   return 0
 

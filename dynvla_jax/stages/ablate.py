@@ -11,6 +11,12 @@ tokenizer, FAST tokenizer, scene cache and SFT runs, and train whatever is missi
   by Dynamics-CoT SFT.
 * ``cot``: no CoT, the meta-action text CoT, Dynamics CoT and the dense visual stand-in (the future BEV
   as 8 x 8 class tokens), with latency (the paper's CoT-design and latency table).
+* ``seeds``: the training-stage table (SFT with / without Dynamics CoT, each with / without RFT, and
+  the ego-status MLP) over several policy-training seeds (``loop.seed`` of SFT, RFT and the MLP; the
+  tokenizer and FAST stay the pipeline's), as mean +- sd with every seed's PDMS, and in how many seeds
+  each of the paper's orderings holds. Seed 0 is the pipeline's own runs. At `small` one run's learned
+  rows move by up to ~3 PDMS with the floating-point rounding of the machine, more than the gaps the
+  paper's orderings are about, so this is the study that can say whether they hold here.
 
 Runs are named by what they change and shared between studies (the full tokenizer of ``tokenizer`` is
 the pipeline's ``tokenizer/``; K = 2 of ``horizon`` is its ``sft_dynamics/``). A finished run whose
@@ -30,7 +36,10 @@ from dynvla_jax.metrics import table
 from dynvla_jax.stages import pipeline
 from dynvla_jax.train import config as config_lib
 
-STUDIES: tuple[str, ...] = ("horizon", "tokens", "tokenizer", "cot")
+STUDIES: tuple[str, ...] = ("horizon", "tokens", "tokenizer", "cot", "seeds")
+# The seeds study: the training-stage rows, in the order of the paper's table, then the MLP baseline.
+SEED_METHODS: tuple[str, ...] = ("sft_none", "sft_dynamics", "rft_none", "rft_dynamics", "ego_mlp")
+DEFAULT_SEEDS: tuple[int, ...] = (0, 1, 2)
 ABLATIONS = "ablations"
 
 
@@ -69,6 +78,8 @@ def runs(study: str) -> list[Run]:
     return [Run("sft_none", {"CoT": "none"}, cot="none"), Run("sft_meta", {"CoT": "textual (meta-action)"}, cot="meta"),
             Run("sft_bev", {"CoT": "visual (future BEV grid)"}, cot="bev"),
             Run("sft_dynamics", {"CoT": "Dynamics CoT"})]
+  if study == "seeds":
+    raise ValueError("the seeds study trains whole training-stage tables, not single SFT rows: see seed_runs()")
   raise ValueError(f"--study: expected one of {STUDIES}, got {study!r}")
 
 
@@ -182,10 +193,22 @@ def _extra(column: str, r: Mapping[str, Any]) -> str:
 
 
 def run(study: str, preset: str, workdir: str, *, overrides: Sequence[str] = (),
-        only: Sequence[str] | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
-  """Train what ``study`` needs in ``workdir``, evaluate, write ablations/<study>.md / .json; return them."""
+        only: Sequence[str] | None = None, seeds: Sequence[int] | None = None,
+        log: Callable[[str], None] = print) -> dict[str, Any]:
+  """Train what ``study`` needs in ``workdir``, evaluate, write ablations/<study>.md / .json; return them.
+
+  ``seeds``: the policy-training seeds of the ``seeds`` study (default ``DEFAULT_SEEDS``); ``only``: the
+  rows of the other studies (run names).
+  """
   if preset not in pipeline.PRESETS:
     raise ValueError(f"--preset: expected one of {pipeline.PRESETS}, got {preset!r}")
+  if study == "seeds":
+    if only:
+      raise ValueError("--runs: not used by the seeds study (it trains every training-stage row); use --seeds")
+    return run_seeds(preset, workdir, seeds=DEFAULT_SEEDS if seeds is None else seeds, overrides=overrides,
+                     log=log)
+  if seeds is not None:
+    raise ValueError(f"--seeds: only the seeds study takes seeds, got --study {study!r}")
   selected = runs(study)
   if only:
     unknown = sorted(set(only) - {r.name for r in selected})
@@ -219,3 +242,146 @@ def run(study: str, preset: str, workdir: str, *, overrides: Sequence[str] = (),
     json.dump(result, f, indent=2)
   return result
 
+
+
+# The seeds study ------------------------------------------------------------------------------------
+def seed_runs(ctx: pipeline.Context, seed: int) -> dict[str, tuple[str, Any]]:
+  """(workdir, resolved config) of each of ``SEED_METHODS`` trained with policy seed ``seed``.
+
+  Seed 0 is the pipeline's own configuration, so its runs are the pipeline's directories when those hold
+  it; other seeds live under ablations/seeds/<method>_seed<S>. Each RFT run starts from its seed's SFT run.
+  """
+  if not isinstance(seed, int) or seed < 0:
+    raise ValueError(f"--seeds: expected ints >= 0, got {seed!r}")
+
+  def place(name: str, cfg: Any) -> str:
+    own = ctx.path(ABLATIONS, "seeds", f"{name}_seed{seed}")
+    return _place(ctx, ctx.path(name), own, cfg) if seed == 0 else own
+
+  out: dict[str, tuple[str, Any]] = {}
+  for cot in ("none", "dynamics"):
+    sft_cfg = config_lib.override(pipeline.sft_config(ctx, cot), {"loop.seed": seed})
+    sft_path = place(f"sft_{cot}", sft_cfg)
+    rft_cfg = config_lib.override(pipeline.rft_config(ctx, cot), {"loop.seed": seed, "data.sft_dir": sft_path})
+    out[f"sft_{cot}"] = (sft_path, sft_cfg)
+    out[f"rft_{cot}"] = (place(f"rft_{cot}", rft_cfg), rft_cfg)
+  mlp_cfg = config_lib.override(pipeline.ego_mlp_config(ctx), {"loop.seed": seed})
+  out["ego_mlp"] = (place("ego_mlp", mlp_cfg), mlp_cfg)
+  return {m: out[m] for m in SEED_METHODS}
+
+
+def _stage_main(method: str) -> Callable[[Any, str], dict[str, Any]]:
+  from dynvla_jax.stages import ego_mlp, rft, sft
+  return {"sft": sft.main, "rft": rft.main, "ego": ego_mlp.main}[method.split("_")[0]]
+
+
+def _mean_sd(values: Sequence[float]) -> tuple[float, float]:
+  """Mean and sample standard deviation (0 for one value)."""
+  n = len(values)
+  mean = sum(values) / n
+  sd = (sum((v - mean) ** 2 for v in values) / (n - 1)) ** 0.5 if n > 1 else 0.0
+  return mean, sd
+
+
+def seeds_table(rows: Mapping[str, Mapping[int, Mapping[str, Any]]]) -> str:
+  """Markdown: one line per method; every seed's PDMS, mean +- sd, and the mean sub-scores and validity."""
+  from dynvla_jax.stages import evaluate
+  seeds = sorted({s for per_seed in rows.values() for s in per_seed})
+  cols = (["Method"] + [f"seed {s}" for s in seeds] + ["PDMS mean +- sd"]
+          + [f"{c} (mean)" for k, c in table.COLUMNS if k != "pdms"] + ["Valid (%)"])
+  lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+  for method, per_seed in rows.items():
+    cells = [evaluate.row_name(method)]
+    cells += [f"{100 * per_seed[s]['overall']['pdms']:.1f}" if s in per_seed else "-" for s in seeds]
+    mean, sd = _mean_sd([100 * r["overall"]["pdms"] for r in per_seed.values()])
+    cells.append(f"{mean:.1f} +- {sd:.1f}")
+    for k, _ in table.COLUMNS:
+      if k != "pdms":
+        cells.append(f"{_mean_sd([100 * r['overall'][k] for r in per_seed.values()])[0]:.1f}")
+    valid = [r["validity"] for r in per_seed.values() if r.get("validity") is not None]
+    cells.append(f"{100 * _mean_sd(valid)[0]:.1f}" if valid else "-")
+    lines.append("| " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def _verdict(mean: float, sd: float, n: int) -> str:
+  """'holds' / 'does NOT hold' on average when the mean paired difference is more than one standard
+  error from 0, else undecided (a seed-to-seed spread that large says nothing either way)."""
+  se = sd / n ** 0.5 if n > 1 else float("inf")
+  if mean > se:
+    return "holds on average"
+  if mean < -se:
+    return "does NOT hold on average"
+  return "undecided: within one standard error of 0"
+
+
+def seeds_findings(rows: Mapping[str, Mapping[int, Mapping[str, Any]]]) -> list[str]:
+  """Per paper ordering: the mean +- sd of the paired PDMS difference over seeds, the seeds in which it
+  holds, and a verdict (``_verdict``); then whether Dynamics CoT + RFT has the best mean of the trained
+  rows (the ego-status MLP included, as in the report) and in how many seeds it is the best row."""
+  from dynvla_jax.stages import evaluate, report
+  pdms = {m: {s: 100 * r["overall"]["pdms"] for s, r in per.items()} for m, per in rows.items()}
+  out = []
+  for better, worse, what in (("sft_dynamics", "sft_none", "Dynamics CoT helps SFT"),
+                              ("rft_dynamics", "rft_none", "Dynamics CoT helps after RFT"),
+                              ("rft_none", "sft_none", "RFT helps without CoT"),
+                              ("rft_dynamics", "sft_dynamics", "RFT helps with Dynamics CoT")):
+    common = sorted(set(pdms.get(better, {})) & set(pdms.get(worse, {})))
+    if not common:
+      continue
+    diffs = [pdms[better][s] - pdms[worse][s] for s in common]
+    mean, sd = _mean_sd(diffs)
+    holds = sum(d > 0 for d in diffs)
+    out.append(f"- {what}: {mean:+.1f} +- {sd:.1f} PDMS over {len(common)} seeds, better in {holds} of "
+               f"{len(common)} ({_verdict(mean, sd, len(common))}).")
+  trained = [m for m in report.TRAINED if m in pdms]
+  seeds = sorted(set.intersection(*(set(pdms[m]) for m in trained))) if trained else []
+  if "rft_dynamics" in trained and len(trained) > 1 and seeds:
+    top = sum(max(trained, key=lambda m: pdms[m][s]) == "rft_dynamics" for s in seeds)
+    means = {m: _mean_sd([pdms[m][s] for s in seeds])[0] for m in trained}
+    rival = max((m for m in trained if m != "rft_dynamics"), key=means.get)
+    mean, sd = _mean_sd([pdms["rft_dynamics"][s] - pdms[rival][s] for s in seeds])
+    tail = (f"against the next row, {evaluate.row_name(rival)} ({means[rival]:.1f}): {mean:+.1f} +- {sd:.1f} "
+            f"({_verdict(mean, sd, len(seeds))}); DynVLA is the best row in {top} of {len(seeds)} seeds.")
+    if means["rft_dynamics"] > means[rival]:
+      out.append(f"- Dynamics CoT + RFT has the highest mean PDMS of the trained rows ({means['rft_dynamics']:.1f}); "
+                 + tail)
+    else:
+      out.append(f"- Dynamics CoT + RFT ({means['rft_dynamics']:.1f} mean) is NOT the best trained row on average; "
+                 + tail)
+  return out
+
+
+def run_seeds(preset: str, workdir: str, *, seeds: Sequence[int] = DEFAULT_SEEDS, overrides: Sequence[str] = (),
+              log: Callable[[str], None] = print) -> dict[str, Any]:
+  """The seeds study: train (or reuse) every ``SEED_METHODS`` run per seed, write ablations/seeds.md / .json."""
+  if not seeds or len(set(seeds)) != len(seeds):
+    raise ValueError(f"--seeds: expected distinct ints >= 0, got {list(seeds)}")
+  workdir = os.path.abspath(workdir)
+  ctx = pipeline.Context(preset=preset, workdir=workdir, overrides=pipeline.parse_overrides(overrides))
+  _ensure_shared(ctx, log)
+  train_tokenizer(ctx, Run("sft_dynamics", {}), log)  # the pipeline's tokenizer (every seed's dynamics tokens)
+  rows: dict[str, dict[int, dict[str, Any]]] = {m: {} for m in SEED_METHODS}
+  dirs: dict[str, dict[int, str]] = {m: {} for m in SEED_METHODS}
+  for seed in seeds:
+    for method, (path, cfg) in seed_runs(ctx, seed).items():
+      s = _finished_or_train(path, cfg, _stage_main(method), f"{method} seed {seed}", log)
+      rows[method][seed] = {"overall": s["overall"], "validity": s.get("validity")}
+      dirs[method][seed] = path
+  text = seeds_table(rows)
+  findings = seeds_findings(rows)
+  out_dir = ctx.path(ABLATIONS)
+  os.makedirs(out_dir, exist_ok=True)
+  doc = (f"# Ablation: training stages over policy seeds {list(seeds)}\n\nPreset `{preset}`, test split, greedy "
+         "decoding; PDMS and sub-scores in %. One tokenizer and one FAST tokenizer (the pipeline's); each seed "
+         "trains SFT, RFT (from that seed's SFT) and the ego-status MLP afresh.\n\n"
+         f"{text}\n\n" + "\n".join(findings) + "\n")
+  with open(os.path.join(out_dir, "seeds.md"), "w") as f:
+    f.write(doc)
+  result = {"study": "seeds", "preset": preset, "seeds": list(seeds),
+            "rows": {m: {str(s): r for s, r in per.items()} for m, per in rows.items()},
+            "dirs": {m: {str(s): d for s, d in per.items()} for m, per in dirs.items()},
+            "table": text, "findings": findings}
+  with open(os.path.join(out_dir, "seeds.json"), "w") as f:
+    json.dump(result, f, indent=2)
+  return result

@@ -174,12 +174,15 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
     from dynvla_jax import closed_loop
     lines += ["## Closed loop (Bench2Drive-style, `closed_loop/`)", "", closed_loop.table_markdown(closed), ""]
   studies = [(name, _load(os.path.join(workdir, "ablations", f"{name}.json"))) for name in
-             ("horizon", "tokens", "tokenizer", "cot")]
+             ("horizon", "tokens", "tokenizer", "cot", "seeds")]
   studies = [(name, st) for name, st in studies if st]
   if studies:
     lines += ["## Ablations (`python -m experiments.ablate`)", ""]
     for name, st in studies:
       lines += [f"**{name}** ([ablations/{name}.md](ablations/{name}.md))", "", st["table"], ""]
+      if name == "seeds":  # its own findings: the paper's orderings over seeds
+        lines += [*st.get("findings", []), ""]
+        continue
       finding = study_finding(st)
       if finding:
         lines += [f"- {finding}", ""]

@@ -202,3 +202,43 @@ def test_study_finding_says_whether_the_default_tops_the_study():
   study["rows"][1]["overall"]["pdms"] = 0.70
   assert "holds" in report.study_finding(study) and "77.0" in report.study_finding(study)
   assert report.study_finding({"rows": study["rows"][:2]}) == ""  # no default row: nothing to compare
+
+
+def test_seeds_study_places_runs_and_summarises_the_orderings_over_seeds(tmp_path):
+  from dynvla_jax.stages import ablate
+  ctx = pipeline.Context("tiny", str(tmp_path), {})
+  zero, one = ablate.seed_runs(ctx, 0), ablate.seed_runs(ctx, 1)
+  assert list(zero) == list(ablate.SEED_METHODS)
+  # Seed 0 is the pipeline's own configuration and directories; other seeds never touch them, and each
+  # seed's RFT starts from that seed's SFT run.
+  assert zero["rft_dynamics"][0] == str(tmp_path / "rft_dynamics")
+  assert zero["sft_none"][1] == pipeline.sft_config(ctx, "none")
+  assert one["sft_dynamics"][0] == str(tmp_path / "ablations" / "seeds" / "sft_dynamics_seed1")
+  assert one["sft_dynamics"][1].loop.seed == 1 and one["ego_mlp"][1].loop.seed == 1
+  assert one["rft_dynamics"][1].data.sft_dir == one["sft_dynamics"][0] and one["rft_dynamics"][1].loop.seed == 1
+  with pytest.raises(ValueError, match="--seeds"):
+    ablate.seed_runs(ctx, -1)
+  with pytest.raises(ValueError, match="--seeds"):
+    ablate.run("cot", "tiny", str(tmp_path), seeds=[0, 1])
+
+  pdms = {"sft_none": (0.74, 0.75), "sft_dynamics": (0.76, 0.74), "rft_none": (0.77, 0.76),
+          "rft_dynamics": (0.78, 0.79), "ego_mlp": (0.775, 0.775)}
+  rows = {m: {s: {"overall": _row(m, p[s])["overall"], "validity": 0.9 if m != "ego_mlp" else None}
+              for s in (0, 1)} for m, p in pdms.items()}
+  text = ablate.seeds_table(rows)
+  assert "| DynVLA (Dynamics CoT + RFT) | 78.0 | 79.0 | 78.5 +- 0.7 | 90.0 | 95.0 | 85.0 | 100.0 | 70.0 | 90.0 |" in text
+  assert "| Ego status MLP | 77.5 | 77.5 | 77.5 +- 0.0 |" in text and text.rstrip().endswith("| - |")
+  found = ablate.seeds_findings(rows)
+  # A mean paired difference within one standard error of 0 decides nothing.
+  assert ("- Dynamics CoT helps SFT: +0.5 +- 2.1 PDMS over 2 seeds, better in 1 of 2 (undecided: within one "
+          "standard error of 0).") in found
+  assert any(f.startswith("- RFT helps without CoT: +2.0 +- 1.4 PDMS over 2 seeds, better in 2 of 2 (holds on average")
+             for f in found)
+  # The ego-status MLP counts as a trained row (as in the report).
+  assert found[-1] == ("- Dynamics CoT + RFT has the highest mean PDMS of the trained rows (78.5); against the next "
+                       "row, Ego status MLP (77.5): +1.0 +- 0.7 (holds on average); DynVLA is the best row in 2 of 2 "
+                       "seeds.")
+  rows["rft_none"][1]["overall"] = _row("rft_none", 0.82)["overall"]
+  assert ablate.seeds_findings(rows)[-1] == (
+      "- Dynamics CoT + RFT (78.5 mean) is NOT the best trained row on average; against the next row, SFT w/o CoT "
+      "+ RFT (79.5): -1.0 +- 2.8 (undecided: within one standard error of 0); DynVLA is the best row in 1 of 2 seeds.")
