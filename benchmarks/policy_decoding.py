@@ -22,7 +22,8 @@ both horizons see the same machine conditions: on a shared CPU whose speed drift
 within a minute, the two separate measurements above can be taken at different speeds. The alternating
 ratio (median of all K = 2 plans over median of all K = 0 plans, with each round's own ratio) is the
 headline ``latency_ratio_k2_over_k0``; the ratio of the separate measurements is kept as
-``latency_ratio_sequential``.
+``latency_ratio_sequential``. The rounds time the decoding without a cache too, so
+``kv_cache_speedup_k2`` (and ``alternating.kv_cache_speedup`` per K) come from the same conditions.
 Prints one JSON object (also written to ``--out``). A benchmark, not a test.
 """
 
@@ -34,7 +35,7 @@ import json
 import platform
 import sys
 import time
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -123,13 +124,8 @@ def _weight_bytes(p: planner_lib.Planner) -> int:
   return int(sum(x.size * x.dtype.itemsize for x in keep))
 
 
-def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observation | None = None
-          ) -> dict[str, float]:
-  obs = obs if obs is not None else _observations(p, max(reps, batch))
-  lat = _time(lambda i: p.plan(_take(obs, [i])).trajectory, reps)
-  big = _take(obs, np.arange(batch))
-  thr = _time(lambda i: p.plan(big).trajectory, max(3, reps // 4))
-  lengths = p.plan(big).length
+def plan_fns(p: planner_lib.Planner, obs: planner_lib.Observation) -> dict[str, Callable[[int], Any]]:
+  """Batch-1 plan of context i: with the KV cache (``p.plan``) and re-running the sequence per token."""
   model = policy_lib.Policy(p.config)
 
   @jax.jit
@@ -143,7 +139,18 @@ def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observ
     return recompute(jnp.asarray(o.images), jnp.asarray(o.instruction), jnp.asarray(o.ego_state),
                      jax.random.key(0))
 
-  rec = _time(one_recompute, max(3, reps // 2))
+  return {"cached": lambda i: p.plan(_take(obs, [i])).trajectory, "recompute": one_recompute}
+
+
+def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observation | None = None
+          ) -> dict[str, float]:
+  obs = obs if obs is not None else _observations(p, max(reps, batch))
+  fns = plan_fns(p, obs)
+  lat = _time(fns["cached"], reps)
+  big = _take(obs, np.arange(batch))
+  thr = _time(lambda i: p.plan(big).trajectory, max(3, reps // 4))
+  lengths = p.plan(big).length
+  rec = _time(fns["recompute"], max(3, reps // 2))
   prefill_ms, token_ms = _breakdown(p, _take(obs, [0]), reps)
   return {"latency_ms_batch1": float(np.median(lat) * 1e3),
           "throughput_plans_per_s": float(batch / np.median(thr)),
@@ -155,19 +162,21 @@ def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observ
           "max_len": p.vocab.max_len}
 
 
-def alternating_latency(planners: dict[str, planner_lib.Planner], obs: planner_lib.Observation, reps: int,
-                        rounds: int) -> dict[str, Any]:
-  """Batch-1 plan latency (ms) of each planner in ``rounds`` alternating rounds of ``reps`` contexts."""
-  times: dict[str, list[float]] = {k: [] for k in planners}
+def alternating(fns: dict[str, Callable[[int], Any]], reps: int, rounds: int) -> dict[str, Any]:
+  """Median latency (ms) of each batch-1 function over ``rounds`` rounds that run every function on
+  ``reps`` contexts in turn (one untimed warm-up call each per round), and each round's medians."""
+  times: dict[str, list[float]] = {k: [] for k in fns}
   per_round: list[dict[str, float]] = []
+  for fn in fns.values():
+    jax.block_until_ready(fn(0))  # compile
   for _ in range(rounds):
     this = {}
-    for name, p in planners.items():
-      jax.block_until_ready(p.plan(_take(obs, [0])).trajectory)  # warm-up: caches hold this planner again
+    for name, fn in fns.items():
+      jax.block_until_ready(fn(0))  # warm-up: the caches hold this function's weights again
       t = []
       for i in range(reps):
         t0 = time.perf_counter()
-        jax.block_until_ready(p.plan(_take(obs, [i])).trajectory)
+        jax.block_until_ready(fn(i))
         t.append(time.perf_counter() - t0)
       times[name] += t
       this[name] = float(np.median(t) * 1e3)
@@ -183,7 +192,7 @@ def main(argv=None) -> int:
   ap.add_argument("--reps", type=int, default=20)
   ap.add_argument("--batch", type=int, default=64)
   ap.add_argument("--world-cache-dir", default="", help="world shard cache (test contexts for --workdirs)")
-  ap.add_argument("--rounds", type=int, default=5, help="alternating rounds of the K=2 / K=0 ratio (0: skip)")
+  ap.add_argument("--rounds", type=int, default=8, help="alternating rounds of the K=2 / K=0 ratio (0: skip)")
   ap.add_argument("--out", default="", help="also write the JSON here")
   args = ap.parse_args(argv)
   runs, planners = {}, {}
@@ -207,12 +216,16 @@ def main(argv=None) -> int:
     out["latency_ratio_sequential"] = lat["K=2"] / lat["K=0"]
     out["latency_ratio_k2_over_k0"] = out["latency_ratio_sequential"]
     if args.rounds > 0:
-      pair = {k: planners[k] for k in ("K=0", "K=2")}
-      alt = alternating_latency(pair, obs if obs is not None else _observations(pair["K=0"], args.reps),
-                                args.reps, args.rounds)
+      fns = {}
+      for k in ("K=0", "K=2"):
+        pf = plan_fns(planners[k], obs if obs is not None else _observations(planners[k], args.reps))
+        fns[k], fns[f"{k} recompute"] = pf["cached"], pf["recompute"]
+      alt = alternating(fns, args.reps, args.rounds)
       lat_alt = alt["latency_ms_batch1"]
-      out["alternating"] = {**alt, "round_ratios": [r["K=2"] / r["K=0"] for r in alt["rounds"]]}
+      out["alternating"] = {**alt, "round_ratios": [r["K=2"] / r["K=0"] for r in alt["rounds"]],
+                            "kv_cache_speedup": {k: lat_alt[f"{k} recompute"] / lat_alt[k] for k in ("K=0", "K=2")}}
       out["latency_ratio_k2_over_k0"] = lat_alt["K=2"] / lat_alt["K=0"]
+      out["kv_cache_speedup_k2"] = out["alternating"]["kv_cache_speedup"]["K=2"]
   text_out = json.dumps(out, indent=1)
   print(text_out)
   if args.out:
