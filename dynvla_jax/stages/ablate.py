@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import statistics
 from typing import Any, Callable, Mapping, Sequence
 
 from dynvla_jax.metrics import table
@@ -243,7 +244,6 @@ def run(study: str, preset: str, workdir: str, *, overrides: Sequence[str] = (),
   return result
 
 
-
 # The seeds study ------------------------------------------------------------------------------------
 def seed_runs(ctx: pipeline.Context, seed: int) -> dict[str, tuple[str, Any]]:
   """(workdir, resolved config) of each of ``SEED_METHODS`` trained with policy seed ``seed``.
@@ -277,10 +277,7 @@ def _stage_main(method: str) -> Callable[[Any, str], dict[str, Any]]:
 
 def _mean_sd(values: Sequence[float]) -> tuple[float, float]:
   """Mean and sample standard deviation (0 for one value)."""
-  n = len(values)
-  mean = sum(values) / n
-  sd = (sum((v - mean) ** 2 for v in values) / (n - 1)) ** 0.5 if n > 1 else 0.0
-  return mean, sd
+  return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
 
 
 def seeds_table(rows: Mapping[str, Mapping[int, Mapping[str, Any]]]) -> str:
