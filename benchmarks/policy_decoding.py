@@ -142,10 +142,9 @@ def plan_fns(p: planner_lib.Planner, obs: planner_lib.Observation) -> dict[str, 
   return {"cached": lambda i: p.plan(_take(obs, [i])).trajectory, "recompute": one_recompute}
 
 
-def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observation | None = None
-          ) -> dict[str, float]:
-  obs = obs if obs is not None else _observations(p, max(reps, batch))
-  fns = plan_fns(p, obs)
+def bench(p: planner_lib.Planner, reps: int, batch: int, obs: planner_lib.Observation,
+          fns: dict[str, Callable[[int], Any]]) -> dict[str, float]:
+  """The sequential measurements of one planner; ``fns`` = ``plan_fns(p, obs)``."""
   lat = _time(fns["cached"], reps)
   big = _take(obs, np.arange(batch))
   thr = _time(lambda i: p.plan(big).trajectory, max(3, reps // 4))
@@ -195,19 +194,18 @@ def main(argv=None) -> int:
   ap.add_argument("--rounds", type=int, default=8, help="alternating rounds of the K=2 / K=0 ratio (0: skip)")
   ap.add_argument("--out", default="", help="also write the JSON here")
   args = ap.parse_args(argv)
-  runs, planners = {}, {}
-  obs = None
+  runs, fns = {}, {}  # fns: each horizon's batch-1 plan functions (compiled once, reused by the rounds)
+  n = max(args.reps, args.batch)
   if args.workdirs:
-    obs = _test_observations(args.preset, max(args.reps, args.batch), args.world_cache_dir)
-    for wd in args.workdirs:
-      p, _ = sft.load(wd)
-      runs[f"K={p.vocab.horizon} ({wd})"] = bench(p, args.reps, args.batch, obs)
-      planners[f"K={p.vocab.horizon}"] = p
+    obs = _test_observations(args.preset, n, args.world_cache_dir)
+    planners = [(f" ({wd})", sft.load(wd)[0]) for wd in args.workdirs]
   else:
-    for k in (int(x) for x in args.horizons.split(",")):
-      p = random_planner(args.preset, k)
-      runs[f"K={k}"] = bench(p, args.reps, args.batch)
-      planners[f"K={k}"] = p
+    planners = [("", random_planner(args.preset, int(k))) for k in args.horizons.split(",")]
+    obs = _observations(planners[0][1], n)
+  for suffix, p in planners:
+    k = f"K={p.vocab.horizon}"
+    fns[k] = plan_fns(p, obs)
+    runs[k + suffix] = bench(p, args.reps, args.batch, obs, fns[k])
   lat = {k.split(" ")[0]: v["latency_ms_batch1"] for k, v in runs.items()}
   out = {"benchmark": "policy_decoding", "preset": args.preset, "trained": bool(args.workdirs),
          "device": str(jax.devices()[0]), "machine": platform.processor() or platform.machine(),
@@ -216,11 +214,8 @@ def main(argv=None) -> int:
     out["latency_ratio_sequential"] = lat["K=2"] / lat["K=0"]
     out["latency_ratio_k2_over_k0"] = out["latency_ratio_sequential"]
     if args.rounds > 0:
-      fns = {}
-      for k in ("K=0", "K=2"):
-        pf = plan_fns(planners[k], obs if obs is not None else _observations(planners[k], args.reps))
-        fns[k], fns[f"{k} recompute"] = pf["cached"], pf["recompute"]
-      alt = alternating(fns, args.reps, args.rounds)
+      alt = alternating({f"{k}{' recompute' if kind == 'recompute' else ''}": fns[k][kind]
+                         for k in ("K=0", "K=2") for kind in ("cached", "recompute")}, args.reps, args.rounds)
       lat_alt = alt["latency_ms_batch1"]
       out["alternating"] = {**alt, "round_ratios": [r["K=2"] / r["K=0"] for r in alt["rounds"]],
                             "kv_cache_speedup": {k: lat_alt[f"{k} recompute"] / lat_alt[k] for k in ("K=0", "K=2")}}

@@ -319,10 +319,7 @@ def seeds_findings(rows: Mapping[str, Mapping[int, Mapping[str, Any]]]) -> list[
   from dynvla_jax.stages import evaluate, report
   pdms = {m: {s: 100 * r["overall"]["pdms"] for s, r in per.items()} for m, per in rows.items()}
   out = []
-  for better, worse, what in (("sft_dynamics", "sft_none", "Dynamics CoT helps SFT"),
-                              ("rft_dynamics", "rft_none", "Dynamics CoT helps after RFT"),
-                              ("rft_none", "sft_none", "RFT helps without CoT"),
-                              ("rft_dynamics", "sft_dynamics", "RFT helps with Dynamics CoT")):
+  for better, worse, what in report.PAPER_ORDERINGS:
     common = sorted(set(pdms.get(better, {})) & set(pdms.get(worse, {})))
     if not common:
       continue

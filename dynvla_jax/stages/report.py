@@ -24,6 +24,12 @@ TRAINING_STAGE_ROWS: tuple[tuple[str, bool, bool], ...] = (  # (method, Dynamics
     ("sft_none", False, False), ("sft_dynamics", True, False), ("rft_none", False, True),
     ("rft_dynamics", True, True))
 TRAINED: tuple[str, ...] = ("ego_mlp", "sft_none", "sft_dynamics", "rft_none", "rft_dynamics")
+# The paper's orderings of the training-stage table: (better, worse, what the comparison says).
+PAPER_ORDERINGS: tuple[tuple[str, str, str], ...] = (
+    ("sft_dynamics", "sft_none", "Dynamics CoT helps SFT"),
+    ("rft_dynamics", "rft_none", "Dynamics CoT helps after RFT"),
+    ("rft_none", "sft_none", "RFT helps without CoT"),
+    ("rft_dynamics", "sft_dynamics", "RFT helps with Dynamics CoT"))
 
 
 def _load(path: str) -> dict[str, Any] | None:
@@ -58,10 +64,8 @@ def order_findings(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
       out.append(f"- {what}: {p[better]:.1f} vs {p[worse]:.1f} PDMS "
                  f"({'holds' if holds else 'does NOT hold in this run'}; the paper: it helps).")
 
-  cmp("sft_dynamics", "sft_none", "Dynamics CoT helps SFT")
-  cmp("rft_dynamics", "rft_none", "Dynamics CoT helps after RFT")
-  cmp("rft_none", "sft_none", "RFT helps without CoT")
-  cmp("rft_dynamics", "sft_dynamics", "RFT helps with Dynamics CoT")
+  for better, worse, what in PAPER_ORDERINGS:
+    cmp(better, worse, what)
   trained = {m: p[m] for m in TRAINED if m in p}
   if "rft_dynamics" in trained:
     best = max(trained, key=trained.get)
@@ -173,8 +177,8 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
   if closed and closed.get("rows"):
     from dynvla_jax import closed_loop
     lines += ["## Closed loop (Bench2Drive-style, `closed_loop/`)", "", closed_loop.table_markdown(closed), ""]
-  studies = [(name, _load(os.path.join(workdir, "ablations", f"{name}.json"))) for name in
-             ("horizon", "tokens", "tokenizer", "cot", "seeds")]
+  from dynvla_jax.stages import ablate
+  studies = [(name, _load(os.path.join(workdir, ablate.ABLATIONS, f"{name}.json"))) for name in ablate.STUDIES]
   studies = [(name, st) for name, st in studies if st]
   if studies:
     lines += ["## Ablations (`python -m experiments.ablate`)", ""]
