@@ -106,7 +106,8 @@ def _breakdown(p: planner_lib.Planner, obs: planner_lib.Observation, reps: int) 
       def body(i, carry):
         logits, cache = carry
         token = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-        return model.apply({"params": params}, token, i, cache, method=policy_lib.Policy.step)
+        return model.apply({"params": params}, token, i, cache, jnp.zeros_like(token),
+                           method=policy_lib.Policy.step)
       return jax.lax.fori_loop(0, n, body, (logits, cache))
     return run
 

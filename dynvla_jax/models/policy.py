@@ -69,6 +69,15 @@ class PolicyConfig:
   mlp_dim: int = 768
   dtype: str = "float32"  # compute dtype ("bfloat16" on accelerators); params and logits stay float32
   remat: bool = False  # rematerialise blocks in the backward pass
+  # Symbol position: add to each target token an embedding of the FAST symbols emitted up to and
+  # including it (0 .. num_symbols). FAST decodes only when the BPE ids hold exactly num_symbols DCT
+  # symbols, and at `small` an action is ~3.6 ids of ~7 symbols each, so without it the model has to
+  # count symbols implicitly (and where it miscounts, the plan does not decode). The three tables
+  # below come from the vocabulary (``policy.vocab.Vocab``), as ``vocab_size`` does.
+  symbol_position: bool = False
+  fast_offset: int = 0  # global id of FAST id 0
+  fast_symbols: tuple[int, ...] = ()  # symbols held by each FAST id
+  num_symbols: int = 0  # symbols of one trajectory
 
   def __post_init__(self):
     h, w = self.image_size
@@ -83,6 +92,11 @@ class PolicyConfig:
     _check(len(self.ego_scale) == self.ego_state_dim and all(s > 0 for s in self.ego_scale), "ego_scale",
            f"{self.ego_state_dim} positive floats", self.ego_scale)
     _check(self.dtype in ("float32", "bfloat16"), "dtype", "'float32' or 'bfloat16'", self.dtype)
+    if self.symbol_position and self.fast_symbols:
+      _check(self.num_symbols >= 1 and 0 <= self.fast_offset
+             and self.fast_offset + len(self.fast_symbols) <= self.vocab_size, "fast_symbols",
+             f"the FAST ids' symbol counts inside the vocabulary ({self.vocab_size}) with num_symbols >= 1",
+             (self.fast_offset, len(self.fast_symbols), self.num_symbols))
 
   @property
   def num_patches(self) -> int:
@@ -189,6 +203,12 @@ class Policy(nn.Module):
     self.token_embed = nn.Embed(c.vocab_size, c.hidden, embedding_init=init, name="token_embed")
     self.text_pos_embedding = self.param("text_pos_embedding", init, (c.text_len, c.hidden))
     self.target_pos_embedding = self.param("target_pos_embedding", init, (c.max_len, c.hidden))
+    if c.symbol_position:
+      if not c.fast_symbols or c.num_symbols < 1:
+        raise ValueError("PolicyConfig.symbol_position: expected the vocabulary's FAST tables (fast_symbols, "
+                         f"num_symbols; set by stages.sft.prepare), got {len(c.fast_symbols)} ids and "
+                         f"num_symbols={c.num_symbols}")
+      self.symbol_embedding = self.param("symbol_embedding", init, (c.num_symbols + 1, c.hidden))
     self.ego_fc1 = nn.Dense(c.hidden, dtype=dt, name="ego_fc1")
     self.ego_fc2 = nn.Dense(c.hidden, dtype=dt, name="ego_fc2")
     block = nn.remat(CachedBlock) if c.remat else CachedBlock
@@ -211,10 +231,26 @@ class Policy(nn.Module):
     txt = self.token_embed(text).astype(dt) + self.text_pos_embedding.astype(dt)[None]
     return jnp.concatenate([img.reshape(b, f * c.num_patches, c.hidden), ego, txt], axis=1)
 
-  def embed_targets(self, tokens: jax.Array, positions: jax.Array) -> jax.Array:
-    """Target ids [B, S] at target positions [S] -> [B, S, D]."""
-    dt = jnp.dtype(self.config.dtype)
-    return self.token_embed(tokens).astype(dt) + self.target_pos_embedding.astype(dt)[positions][None]
+  def embed_targets(self, tokens: jax.Array, positions: jax.Array, symbols: jax.Array | None = None
+                    ) -> jax.Array:
+    """Target ids [B, S] at target positions [S] (and, with ``symbol_position``, the FAST symbols
+    emitted through each, [B, S]) -> [B, S, D]."""
+    c = self.config
+    dt = jnp.dtype(c.dtype)
+    x = self.token_embed(tokens).astype(dt) + self.target_pos_embedding.astype(dt)[positions][None]
+    if c.symbol_position:
+      if symbols is None:
+        raise ValueError("Policy.step: this policy has symbol_position=True; expected `symbols` (the FAST "
+                         "symbols emitted through each token, int [B]), got None")
+      x = x + self.symbol_embedding.astype(dt)[jnp.clip(symbols, 0, c.num_symbols)]
+    return x
+
+  def symbol_counts(self, tokens: jax.Array) -> jax.Array:
+    """FAST symbols held by ids [B, S], summed along S: int32 [B, S] (what ``step`` is given)."""
+    c = self.config
+    table = jnp.zeros(c.vocab_size, jnp.int32).at[c.fast_offset:c.fast_offset + len(c.fast_symbols)].set(
+        jnp.asarray(c.fast_symbols, jnp.int32))
+    return jnp.cumsum(table[tokens], axis=-1)
 
   def _logits(self, h: jax.Array) -> jax.Array:
     return self.head(self.ln_final(h)).astype(jnp.float32)
@@ -225,8 +261,10 @@ class Policy(nn.Module):
     """Logits [B, L, V] (float32) predicting ``targets`` [B, L] from the prefix and targets[:, :-1]."""
     c = self.config
     length = targets.shape[1]
+    inputs = targets[:, :-1]
+    symbols = self.symbol_counts(inputs) if c.symbol_position else None
     x = jnp.concatenate([self.embed_prefix(images, text, ego_state),
-                         self.embed_targets(targets[:, :-1], jnp.arange(length - 1))], axis=1)
+                         self.embed_targets(inputs, jnp.arange(length - 1), symbols)], axis=1)
     mask = prefix_lm_mask(c.prefix_len, x.shape[1])[None]
     for blk in self.blocks:
       x, _ = blk(x, mask)
@@ -245,11 +283,14 @@ class Policy(nn.Module):
       cache.append((jnp.pad(k, pad), jnp.pad(v, pad)))
     return self._logits(x[:, -1]), tuple(cache)
 
-  def step(self, token: jax.Array, position: jax.Array, cache: Cache) -> tuple[jax.Array, Cache]:
-    """Feed y_position (ids [B]) -> (logits [B, V] for y_{position+1}, the updated cache)."""
+  def step(self, token: jax.Array, position: jax.Array, cache: Cache, symbols: jax.Array | None = None
+           ) -> tuple[jax.Array, Cache]:
+    """Feed y_position (ids [B]; ``symbols`` [B] the FAST symbols emitted through it, needed with
+    ``symbol_position``) -> (logits [B, V] for y_{position+1}, the updated cache)."""
     c = self.config
     index = c.prefix_len + position
-    x = self.embed_targets(token[:, None], jnp.reshape(position, (1,)))
+    x = self.embed_targets(token[:, None], jnp.reshape(position, (1,)),
+                           None if symbols is None else symbols[:, None])
     mask = (jnp.arange(c.cache_len) <= index)[None, None]  # [1, 1, T]
     new_cache = []
     for blk, kv in zip(self.blocks, cache):

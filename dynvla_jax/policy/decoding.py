@@ -125,7 +125,8 @@ def decode_from_cache(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vo
     token, logp, remaining, done = select(logits, i, remaining, done)
     tokens = jax.lax.dynamic_update_slice(tokens, token[:, None], (0, i))
     logps = jax.lax.dynamic_update_slice(logps, logp[:, None], (0, i))
-    logits, cache = model.apply({"params": params}, token, i, cache, method=policy_lib.Policy.step)
+    logits, cache = model.apply({"params": params}, token, i, cache, vocab.num_symbols - remaining,
+                                method=policy_lib.Policy.step)
     return i + 1, logits, cache, tokens, logps, done, remaining
 
   carry = (jnp.zeros((), jnp.int32), logits, cache, jnp.full((n, length), vocab_lib.PAD, jnp.int32),

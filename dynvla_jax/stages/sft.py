@@ -607,6 +607,9 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
                      test_samples, ds) if with_test else None
   vocab = vocab_lib.Vocab.create(config.cot_layout(tok_ident), fast_tok, len(text.WORDS), config.k)
   model_cfg = dataclasses.replace(config.model, vocab_size=vocab.size, max_len=vocab.max_len)
+  if model_cfg.symbol_position:
+    model_cfg = dataclasses.replace(model_cfg, fast_offset=vocab.action_offset, fast_symbols=vocab.action_symbols,
+                                    num_symbols=vocab.num_symbols)
   fast_dir = config.data.fast_dir and os.path.abspath(config.data.fast_dir) or "fast"
   assets = {"stage": config.name, "policy_config": config_lib.to_dict(model_cfg), "vocab": vocab.to_dict(),
             "fast_dir": fast_dir, "fast_fingerprint": fast_tok.fingerprint, "tokenizer": tok_ident,

@@ -1,5 +1,7 @@
 """KV-cache decoding: equal to full recomputation, constrained sequences always decode, groups vmap."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -164,3 +166,31 @@ def test_relaxed_fast_decodes_a_short_action_segment(setup, fast_tok):
   assert plans["short"][True].valid.all() and not plans["short"][True].fast_exact.any()
   want, _ = fast_tok.decode_batch(one, np.full(B, n_sym - 2), relaxed=True)
   np.testing.assert_allclose(plans["short"][True].trajectory, want, atol=1e-4)
+
+
+def test_symbol_position_decoding_matches_teacher_forcing(setup):
+  """With the FAST symbol-position embedding, the decode loop's running symbol count (from the
+  constrained decoder's bookkeeping) and the teacher-forced cumulative count are the same input."""
+  vocab, base, _, obs, txt = setup
+  cfg = dataclasses.replace(base, symbol_position=True, fast_offset=vocab.action_offset,
+                            fast_symbols=vocab.action_symbols, num_symbols=vocab.num_symbols)
+  params = policy_lib.init(cfg, jax.random.key(0))
+  params["symbol_embedding"] = params["symbol_embedding"] * 50.0  # make the count matter at init
+  model = policy_lib.Policy(cfg)
+  args = (jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state))
+  conf = decoding.DecodeConfig(temperature=1.0, constrained=True)
+  gen = jax.jit(lambda p, k: decoding.generate(model, p, vocab, *args, k, conf))(params, jax.random.key(3))
+  tf = decoding.sequence_logps(model, params, *args, gen.tokens)
+  live = np.arange(vocab.max_len)[None] < np.asarray(gen.length)[:, None]
+  assert np.asarray(vocab.symbols_per_id())[np.asarray(gen.tokens)].sum(-1).tolist() == [vocab.num_symbols] * B
+  np.testing.assert_allclose(np.asarray(tf)[live], np.asarray(gen.logps)[live], atol=1e-4)
+  # The count is an input: the same tokens scored as if no symbols had been emitted differ.
+  _, cache = model.apply({"params": params}, *args, method=policy_lib.Policy.prefill)
+  tok = jnp.full((B,), vocab.action_offset, jnp.int32)
+  at = lambda s: model.apply({"params": params}, tok, jnp.asarray(vocab.action_start), cache, s,  # noqa: E731
+                             method=policy_lib.Policy.step)[0]
+  assert float(jnp.max(jnp.abs(at(jnp.zeros(B, jnp.int32)) - at(jnp.full(B, 5, jnp.int32))))) > 1e-3
+  with pytest.raises(ValueError, match="symbols"):
+    model.apply({"params": params}, tok, jnp.asarray(0), cache, method=policy_lib.Policy.step)
+  with pytest.raises(ValueError, match="FAST tables"):
+    policy_lib.init(dataclasses.replace(base, symbol_position=True), jax.random.key(0))
