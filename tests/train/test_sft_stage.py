@@ -67,11 +67,16 @@ def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
 
 
 def test_without_cot_needs_no_tokenizer(tmp_path, ds):
+  """(Also the FAST symbol-position option end to end: the vocabulary's tables reach the saved policy.)"""
   wd = str(tmp_path / "none")
-  s = sft.main(_cfg(2, cot="none"), wd, ds=ds)
+  s = sft.main(_cfg(2, cot="none", **{"model.symbol_position": "true"}), wd, ds=ds)
   assert s["cot"] == "none" and s["horizon"] == 0 and "dynamics_accuracy" not in s
+  assert 0.0 <= s["validity"] <= 1.0 and np.isfinite(s["overall"]["pdms"])
   planner, _ = sft.load(wd)
   assert planner.vocab.action_start == 1 and planner.vocab.num_dyn_tokens == 0
+  c, v = planner.config, planner.vocab
+  assert c.symbol_position and c.fast_offset == v.action_offset and c.fast_symbols == v.action_symbols
+  assert c.num_symbols == v.num_symbols and "symbol_embedding" in planner.params
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   assert "loss/dyn" in rows[0] and rows[0]["loss/dyn"] == 0.0  # no dynamics segment to learn
 
