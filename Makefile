@@ -32,8 +32,10 @@ $(VSTAMP): pyproject.toml
 verify: $(VSTAMP)
 	$(VPY) -m pytest -q -s tests_verify
 
+# Two pytest-xdist workers, a test file each at a time (module fixtures stay in one process).
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 run: $(STAMP)
 	$(PY) -m experiments.pipeline --preset $(PRESET) --workdir $(WORKDIR)

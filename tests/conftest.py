@@ -32,6 +32,8 @@ def pytest_collection_finish(session):
   """Start the 8-device child processes as soon as collection is done, when their checks were collected:
   they run beside the rest of the suite (which mostly keeps one core busy) instead of after it. They get
   the tiny batch this process generates anyway (``tiny_batch``), so that neither compiles the world."""
+  if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest-xdist (`make test`): the worker that runs them starts
+    return  # them (every worker collects every test); the other worker keeps the second core busy meanwhile
   for item in session.items:
     if item.nodeid.startswith("tests/sharding/test_multi_device.py::test_on_eight_simulated_devices"):
       item.module.start_children(_tiny_batch())

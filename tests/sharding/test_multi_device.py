@@ -86,9 +86,10 @@ def start_children(samples=None) -> None:
 
 
 @pytest.fixture(scope="module")
-def children():
-  """Wait for the child groups; -> ({test: (outcome, message)}, {group: output})."""
-  start_children()
+def children(tiny_batch):
+  """Wait for the child groups (started here if collection did not: under pytest-xdist, by the worker
+  that runs this module); -> ({test: (outcome, message)}, {group: output})."""
+  start_children(tiny_batch)
   outcomes, logs = {}, {}
   for group, (proc, xml) in _CHILDREN.items():
     try:
