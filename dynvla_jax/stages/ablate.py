@@ -301,6 +301,25 @@ def seeds_table(rows: Mapping[str, Mapping[int, Mapping[str, Any]]]) -> str:
   return "\n".join(lines)
 
 
+def seeds_family_table(rows: Mapping[str, Mapping[int, Mapping[str, Any]]],
+                       baselines: Mapping[str, Mapping[str, float]] | None = None) -> str:
+  """Markdown: the mean PDMS over seeds per scenario family (rows) of every method (columns), then the
+  untrained ``baselines`` ({row name: {family: PDMS}}, e.g. the expert and constant brake) for scale."""
+  from dynvla_jax.stages import evaluate
+  families = list(dict.fromkeys(f for per in rows.values() for r in per.values() for f in r.get("per_family", {})))
+  baselines = dict(baselines or {})
+  cols = ["Family"] + [evaluate.row_name(m) for m in rows] + [evaluate.row_name(b) for b in baselines]
+  lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+  for fam in families:
+    cells = [fam]
+    for per in rows.values():
+      vals = [100 * r["per_family"][fam] for r in per.values() if fam in r.get("per_family", {})]
+      cells.append(f"{statistics.fmean(vals):.1f}" if vals else "-")
+    cells += [f"{100 * b[fam]:.1f}" if fam in b else "-" for b in baselines.values()]
+    lines.append("| " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
 def _verdict(mean: float, sd: float, n: int) -> str:
   """'holds' / 'does NOT hold' on average when the mean paired difference is more than one standard
   error from 0, else undecided (a seed-to-seed spread that large says nothing either way)."""
@@ -360,22 +379,32 @@ def run_seeds(preset: str, workdir: str, *, seeds: Sequence[int] = DEFAULT_SEEDS
   for seed in seeds:
     for method, (path, cfg) in seed_runs(ctx, seed).items():
       s = _finished_or_train(path, cfg, _stage_main(method), f"{method} seed {seed}", log)
-      rows[method][seed] = {"overall": s["overall"], "validity": s.get("validity")}
+      rows[method][seed] = {"overall": s["overall"], "validity": s.get("validity"),
+                            "per_family": {f: v["pdms"] for f, v in s.get("per_family", {}).items()}}
       dirs[method][seed] = path
   text = seeds_table(rows)
   findings = seeds_findings(rows)
+  from dynvla_jax.stages import evaluate
+  evaluation = {}  # the pipeline's untrained rows, per family, when its evaluation stage has run
+  if os.path.exists(ctx.path("summary.json")):
+    with open(ctx.path("summary.json")) as f:
+      evaluation = json.load(f).get("rows", {})
+  baselines = {b: {f: v["pdms"] for f, v in evaluation[b].get("per_family", {}).items()}
+               for b in evaluate.BASELINES if b in evaluation}
+  families = seeds_family_table(rows, baselines)
   out_dir = ctx.path(ABLATIONS)
   os.makedirs(out_dir, exist_ok=True)
   doc = (f"# Ablation: training stages over policy seeds {list(seeds)}\n\nPreset `{preset}`, test split, greedy "
          "decoding; PDMS and sub-scores in %. One tokenizer and one FAST tokenizer (the pipeline's); each seed "
          "trains SFT, RFT (from that seed's SFT) and the ego-status MLP afresh.\n\n"
-         f"{text}\n\n" + "\n".join(findings) + "\n")
+         f"{text}\n\n" + "\n".join(findings) + "\n\nMean PDMS over the seeds per scenario family (%), with the "
+         "pipeline's untrained rows for scale:\n\n" + families + "\n")
   with open(os.path.join(out_dir, "seeds.md"), "w") as f:
     f.write(doc)
   result = {"study": "seeds", "preset": preset, "seeds": list(seeds),
             "rows": {m: {str(s): r for s, r in per.items()} for m, per in rows.items()},
             "dirs": {m: {str(s): d for s, d in per.items()} for m, per in dirs.items()},
-            "table": text, "findings": findings}
+            "table": text, "findings": findings, "family_table": families}
   with open(os.path.join(out_dir, "seeds.json"), "w") as f:
     json.dump(result, f, indent=2)
   return result

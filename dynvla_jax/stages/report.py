@@ -186,6 +186,8 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
       lines += [f"**{name}** ([ablations/{name}.md](ablations/{name}.md))", "", st["table"], ""]
       if name == "seeds":  # its own findings: the paper's orderings over seeds
         lines += [*st.get("findings", []), ""]
+        if st.get("family_table"):
+          lines += ["Mean PDMS over the seeds per scenario family:", "", st["family_table"], ""]
         continue
       finding = study_finding(st)
       if finding:

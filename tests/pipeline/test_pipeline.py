@@ -238,6 +238,12 @@ def test_seeds_study_places_runs_and_summarises_the_orderings_over_seeds(tmp_pat
   assert found[-1] == ("- Dynamics CoT + RFT has the highest mean PDMS of the trained rows (78.5); against the next "
                        "row, Ego status MLP (77.5): +1.0 +- 0.7 (holds on average); DynVLA is the best row in 2 of 2 "
                        "seeds.")
+  # Per scenario family: each method's mean over the seeds, then the untrained rows for scale.
+  rows["sft_none"][0]["per_family"] = {"lane_follow": 0.80, "emergency_brake": 0.20}
+  rows["sft_none"][1]["per_family"] = {"lane_follow": 0.90, "emergency_brake": 0.30}
+  fams = ablate.seeds_family_table({"sft_none": rows["sft_none"]}, {"constant_brake": {"lane_follow": 0.6}})
+  assert fams.splitlines()[0] == "| Family | SFT w/o CoT | Constant brake (3 m/s^2) |"
+  assert fams.splitlines()[2:] == ["| lane_follow | 85.0 | 60.0 |", "| emergency_brake | 25.0 | - |"]
   rows["rft_none"][1]["overall"] = _row("rft_none", 0.82)["overall"]
   assert ablate.seeds_findings(rows)[-1] == (
       "- Dynamics CoT + RFT (78.5 mean) is NOT the best trained row on average; against the next row, SFT w/o CoT "
