@@ -8,6 +8,9 @@ trained from scratch on the world, sized by ``VARIANTS``. One sequence per examp
                instruction words T_t (token + position embeddings), BOS]          P tokens
     targets = y_0 .. y_{L-1}  (``policy.vocab``: [BOD, D.., EOD, BOA, A.., EOA])
 
+With ``symbol_position`` each target token also gets an embedding of the FAST symbols emitted up to and
+including it (teacher forcing counts them from the targets, ``step`` is given the decode loop's count).
+
 The prefix attends bidirectionally inside itself; target positions attend to the whole prefix and
 causally to earlier targets (a prefix-LM mask: position i sees j iff j < P or j <= i). The output at
 the BOS position predicts y_0 and the output at y_i predicts y_{i+1}.
