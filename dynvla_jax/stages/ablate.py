@@ -301,6 +301,11 @@ def seeds_table(rows: Mapping[str, Mapping[int, Mapping[str, Any]]]) -> str:
   return "\n".join(lines)
 
 
+def _family_pdms(row: Mapping[str, Any]) -> dict[str, float]:
+  """{family: PDMS} of one evaluated row (a stage summary or a pipeline summary row)."""
+  return {f: v["pdms"] for f, v in row.get("per_family", {}).items()}
+
+
 def seeds_family_table(rows: Mapping[str, Mapping[int, Mapping[str, Any]]],
                        baselines: Mapping[str, Mapping[str, float]] | None = None) -> str:
   """Markdown: the mean PDMS over seeds per scenario family (rows) of every method (columns), then the
@@ -379,18 +384,14 @@ def run_seeds(preset: str, workdir: str, *, seeds: Sequence[int] = DEFAULT_SEEDS
   for seed in seeds:
     for method, (path, cfg) in seed_runs(ctx, seed).items():
       s = _finished_or_train(path, cfg, _stage_main(method), f"{method} seed {seed}", log)
-      rows[method][seed] = {"overall": s["overall"], "validity": s.get("validity"),
-                            "per_family": {f: v["pdms"] for f, v in s.get("per_family", {}).items()}}
+      rows[method][seed] = {"overall": s["overall"], "validity": s.get("validity"), "per_family": _family_pdms(s)}
       dirs[method][seed] = path
   text = seeds_table(rows)
   findings = seeds_findings(rows)
-  from dynvla_jax.stages import evaluate
-  evaluation = {}  # the pipeline's untrained rows, per family, when its evaluation stage has run
-  if os.path.exists(ctx.path("summary.json")):
-    with open(ctx.path("summary.json")) as f:
-      evaluation = json.load(f).get("rows", {})
-  baselines = {b: {f: v["pdms"] for f, v in evaluation[b].get("per_family", {}).items()}
-               for b in evaluate.BASELINES if b in evaluation}
+  from dynvla_jax.stages import evaluate, report
+  # The pipeline's untrained rows, per family, when its report has been written.
+  evaluation = (report.load_json(ctx.path("summary.json")) or {}).get("rows", {})
+  baselines = {b: _family_pdms(evaluation[b]) for b in evaluate.BASELINES if b in evaluation}
   families = seeds_family_table(rows, baselines)
   out_dir = ctx.path(ABLATIONS)
   os.makedirs(out_dir, exist_ok=True)

@@ -32,7 +32,8 @@ PAPER_ORDERINGS: tuple[tuple[str, str, str], ...] = (
     ("rft_dynamics", "sft_dynamics", "RFT helps with Dynamics CoT"))
 
 
-def _load(path: str) -> dict[str, Any] | None:
+def load_json(path: str) -> dict[str, Any] | None:
+  """The JSON at ``path``, or None when there is no such file."""
   if not os.path.exists(path):
     return None
   with open(path) as f:
@@ -112,7 +113,7 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
   """Write ``workdir/report.md`` and ``workdir/summary.json`` from the finished stages; returns the path."""
   from dynvla_jax.stages import evaluate
 
-  ev = _load(os.path.join(workdir, "evaluation", "summary.json"))
+  ev = load_json(os.path.join(workdir, "evaluation", "summary.json"))
   if ev is None:
     raise ValueError(f"{workdir}: no evaluation/summary.json; run the evaluation stage first")
   rows: Sequence[Mapping[str, Any]] = ev["rows"]
@@ -129,7 +130,7 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
                                "families.png"),
       "world": _copy_figure(os.path.join(workdir, "world", "contact_sheet.png"), fig_dir, "world.png"),
   }
-  tok = _load(os.path.join(workdir, "tokenizer", "summary.json")) or {}
+  tok = load_json(os.path.join(workdir, "tokenizer", "summary.json")) or {}
   n = rows[0].get("count")
   preset = state.get("preset", "?")
   lines = [f"# DynVLA on the built-in world: preset `{preset}`", "",
@@ -173,12 +174,12 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
                        ("codes", "active codes over training")):
     if figs[key]:
       lines += [f"![{caption}]({figs[key]})", ""]
-  closed = _load(os.path.join(workdir, "closed_loop", "summary.json"))
+  closed = load_json(os.path.join(workdir, "closed_loop", "summary.json"))
   if closed and closed.get("rows"):
     from dynvla_jax import closed_loop
     lines += ["## Closed loop (Bench2Drive-style, `closed_loop/`)", "", closed_loop.table_markdown(closed), ""]
   from dynvla_jax.stages import ablate
-  studies = [(name, _load(os.path.join(workdir, ablate.ABLATIONS, f"{name}.json"))) for name in ablate.STUDIES]
+  studies = [(name, load_json(os.path.join(workdir, ablate.ABLATIONS, f"{name}.json"))) for name in ablate.STUDIES]
   studies = [(name, st) for name, st in studies if st]
   if studies:
     lines += ["## Ablations (`python -m experiments.ablate`)", ""]
