@@ -35,6 +35,7 @@ import jax.numpy as jnp
 
 from dynvla_jax import checks
 from dynvla_jax.models import layers
+from dynvla_jax.policy import vocab as vocab_lib
 
 Params = Any
 Cache = tuple[tuple[jax.Array, jax.Array], ...]  # per layer (keys, values) [B H, T, K]
@@ -251,8 +252,7 @@ class Policy(nn.Module):
   def symbol_counts(self, tokens: jax.Array) -> jax.Array:
     """FAST symbols held by ids [B, S], summed along S: int32 [B, S] (what ``step`` is given)."""
     c = self.config
-    table = jnp.zeros(c.vocab_size, jnp.int32).at[c.fast_offset:c.fast_offset + len(c.fast_symbols)].set(
-        jnp.asarray(c.fast_symbols, jnp.int32))
+    table = jnp.asarray(vocab_lib.symbol_table(c.vocab_size, c.fast_offset, c.fast_symbols))
     return jnp.cumsum(table[tokens], axis=-1)
 
   def _logits(self, h: jax.Array) -> jax.Array:

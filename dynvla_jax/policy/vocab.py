@@ -35,6 +35,13 @@ SPECIALS: tuple[str, ...] = ("<pad>", "<bos>", "<eos>", "<bod>", "<eod>", "<boa>
 PAD, BOS, EOS, BOD, EOD, BOA, EOA = range(len(SPECIALS))
 
 
+def symbol_table(size: int, action_offset: int, action_symbols: tuple[int, ...]) -> np.ndarray:
+  """int32 [size]: the FAST symbols of each global id, ``action_symbols`` from ``action_offset`` on."""
+  out = np.zeros(size, np.int32)
+  out[action_offset:action_offset + len(action_symbols)] = np.asarray(action_symbols, np.int32)
+  return out
+
+
 @dataclasses.dataclass(frozen=True)
 class Vocab:
   """Id ranges of the policy vocabulary and the target format for one horizon K."""
@@ -125,9 +132,7 @@ class Vocab:
 
   def symbols_per_id(self) -> np.ndarray:
     """int32 [size]: FAST symbols held by each global id (0 for every non-action id)."""
-    out = np.zeros(self.size, np.int32)
-    out[self.action_offset:] = np.asarray(self.action_symbols, np.int32)
-    return out
+    return symbol_table(self.size, self.action_offset, self.action_symbols)
 
   # Building targets (host, numpy) -----------------------------------------------------------------------
   def targets(self, dynamics: np.ndarray, actions: np.ndarray, lengths: np.ndarray
