@@ -27,6 +27,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--scales", type=_floats, default=None, help="comma-separated scales to measure")
   p.add_argument("--representation", choices=fast.REPRESENTATIONS, default=None)
   p.add_argument("--vocab-size", type=int, default=None)
+  p.add_argument("--no-bpe", action="store_true",
+                 help="skip the BPE step: one token per DCT symbol (FastConfig.bpe=False)")
   p.add_argument("--num-train", type=int, default=None, help="default: the world preset's num_train")
   p.add_argument("--num-test", type=int, default=None, help="default: the world preset's num_test")
   p.add_argument("--world-cache", default=None, help="world shard cache directory (read, filled if missing)")
@@ -39,6 +41,8 @@ def main(argv: list[str] | None = None) -> None:
   args = parse_args(argv)
   fast_overrides = {k: v for k, v in (("scale", args.scale), ("representation", args.representation),
                                       ("vocab_size", args.vocab_size)) if v is not None}
+  if args.no_bpe:
+    fast_overrides["bpe"] = False
   overrides = {k: v for k, v in (("source", args.source), ("num_train", args.num_train),
                                  ("num_test", args.num_test), ("scales", args.scales),
                                  ("compare", args.compare), ("world_cache_dir", args.world_cache))

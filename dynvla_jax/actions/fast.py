@@ -11,7 +11,8 @@ Vision-Language-Action Models", Pertsch et al. 2025) compresses an action chunk 
      the minimum integer seen in training, map each integer to one unicode symbol;
   5. byte-pair encoding over those symbol strings, trained with HuggingFace ``tokenizers`` (no
      pre-tokenizer, so a trajectory is one "word"; min frequency 2; every symbol of the alphabet is a
-     token of its own, so any trajectory is encodable).
+     token of its own, so any trajectory is encodable). ``FastConfig.bpe=False`` skips this step: one
+     token per symbol, 8 * D tokens per trajectory (the FAST paper's "without BPE" variant).
 
 Decoding inverts every step. It never raises: an empty, truncated, over-long or out-of-range sequence
 (anything that does not yield exactly T * D integers) decodes to the fallback trajectory, all zeros,
@@ -105,6 +106,9 @@ class FastConfig:
   # their range on each side, so test coefficients slightly beyond the training range stay exact
   min_halfrange: float = 1e-3  # floor on (q_high - q_low) / 2: a constant dimension must not divide by 0
   min_chord: float = 0.25  # m; shorter chords keep the previous heading (xy representations only)
+  # Step 5 on / off. False: no merges, every DCT symbol is a token of its own (T * D tokens per
+  # trajectory, ids = the alphabet, at most ``vocab_size``); the FAST paper's "without BPE" ablation.
+  bpe: bool = True
 
   def __post_init__(self):
     _check(self.representation in REPRESENTATIONS, "representation", f"one of {REPRESENTATIONS}",
@@ -125,6 +129,7 @@ class FastConfig:
            "min_halfrange", "a number in (0, 1]", self.min_halfrange)
     _check(isinstance(self.min_chord, (int, float)) and 0.0 <= self.min_chord <= 5.0, "min_chord",
            "a number in [0, 5] (m)", self.min_chord)
+    _check(isinstance(self.bpe, bool), "bpe", "a bool", self.bpe)
 
   @property
   def dims(self) -> int:
@@ -276,9 +281,9 @@ def _symbols(ints: np.ndarray) -> list[str]:
 class FastTokenizer:
   """A fitted FAST tokenizer: normalization statistics, integer offset and a BPE model.
 
-  Build one with ``fit`` or ``load``. Ids are in [0, config.vocab_size); the BPE may stop merging
-  before it fills the vocabulary (``num_tokens`` <= ``vocab_size``), ids at or above ``num_tokens``
-  then decode as invalid.
+  Build one with ``fit`` or ``load``. Ids are in [0, ``vocab_size``): ``config.vocab_size`` with BPE,
+  which may stop merging before it fills the vocabulary (``num_tokens`` <= ``vocab_size``; ids at or
+  above ``num_tokens`` then decode as invalid), and the alphabet without it (``config.bpe=False``).
   """
 
   def __init__(self, config: FastConfig, centre: np.ndarray, halfrange: np.ndarray, min_int: int,
@@ -313,6 +318,12 @@ class FastTokenizer:
       self._token_len[i] = len(codes)
       self._token_sym[i, :len(codes)] = codes
     self._fingerprint: str | None = None
+
+  @property
+  def vocab_size(self) -> int:
+    """Size of the id space a consumer reserves (a policy's action ids): ``config.vocab_size`` with BPE,
+    the alphabet (every id a single symbol) without."""
+    return self.config.vocab_size if self.config.bpe else self.num_tokens
 
   @property
   def token_lengths(self) -> np.ndarray:
@@ -434,9 +445,12 @@ class FastTokenizer:
   # -- identity, persistence ----------------------------------------------------------------------
 
   def _meta(self) -> dict[str, Any]:
+    config = self.config.to_dict()
+    if config["bpe"]:  # added after format 1: left out at its default, so older fingerprints still hold
+      del config["bpe"]
     return {
         "format_version": _FORMAT_VERSION,
-        "config": self.config.to_dict(),
+        "config": config,
         # float64 repr round-trips exactly through JSON.
         "centre": [float(v) for v in self.centre],
         "halfrange": [float(v) for v in self.halfrange],
@@ -528,6 +542,8 @@ def fit(trajectories: Any, config: FastConfig) -> FastTokenizer:
   if alphabet_size > config.vocab_size:
     raise ValueError(f"FastConfig.vocab_size: expected >= the alphabet of {alphabet_size} symbols that "
                      f"scale={config.scale} needs on this data, got {config.vocab_size}")
+  if not config.bpe:  # FAST without BPE: the alphabet alone, one token per symbol
+    return FastTokenizer(config, centre, halfrange, min_int, alphabet_size, _alphabet_bpe(alphabet_size))
   bpe = Tokenizer(models.BPE())  # no normalizer, no pre-tokenizer, no unk: symbols are the alphabet
   trainer = trainers.BpeTrainer(
       vocab_size=config.vocab_size,

@@ -77,11 +77,11 @@ class Vocab:
              max_actions: int = 0) -> "Vocab":
     """The layout for a Dynamics Tokenizer config and a fitted ``FastTokenizer``."""
     low, high = tokenizer_config.token_range()
-    symbols = np.zeros(fast_tokenizer.config.vocab_size, np.int64)
+    symbols = np.zeros(fast_tokenizer.vocab_size, np.int64)
     symbols[:fast_tokenizer.num_tokens] = fast_tokenizer.token_lengths
     return cls(num_words=int(num_words), dyn_low=tuple(int(x) for x in low),
                dyn_high=tuple(int(x) for x in high), num_dynamics=int(tokenizer_config.vocab_size),
-               num_actions=int(fast_tokenizer.config.vocab_size),
+               num_actions=int(fast_tokenizer.vocab_size),
                action_symbols=tuple(int(x) for x in symbols),
                num_symbols=int(fast_tokenizer.config.num_symbols), horizon=horizon, max_actions=max_actions)
 

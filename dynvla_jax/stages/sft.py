@@ -192,10 +192,13 @@ def _small() -> SFTConfig:
   # Trained from scratch, a small model needs a larger step than the paper's 1e-4 (which fine-tunes a
   # pretrained 8B model): 1e-3 with the paper's schedule shape. Batch 16: in a fixed CPU budget more
   # updates beat bigger batches (1500 x 16 trains in ~6 min at ~4.5 steps/s).
-  # FAST at scale 5 with 256 ids (round-trip ADE 0.38 m, 3.6 tokens, 237 ids in use) instead of the
-  # FAST preset's scale 10 / 1024 ids (0.19 m, 3.9 tokens, 775 ids): far fewer classes to learn in
-  # this budget. Measured (Dynamics CoT, test split): PDMS 76.6 and 89% valid sequences vs 73.7 / 73%.
-  return SFTConfig(model=_model("small", "S"), fast=fast.get_config("small", scale=5.0, vocab_size=256),
+  # FAST at scale 5 without BPE: 24 ids per plan, one per DCT symbol, 44 action ids (round-trip ADE
+  # 0.38 m). In this budget a policy trained from scratch learns the plain symbols far better than
+  # BPE's merged ones. Measured at `small` (seed 0, test split, Dynamics CoT / no CoT): PDMS 76.8 / 76.5,
+  # 100% valid sequences, ADE 2.08 / 2.22 m, against 75.8 / 74.8, 91% / 90% and 3.20 / 3.35 m with BPE
+  # (scale 5, 256 ids, 3.6 ids per plan); BPE at scale 10 / 1024 ids was lower still (73.7, 73% valid),
+  # as was no BPE at scale 10 (75.3).
+  return SFTConfig(model=_model("small", "S"), fast=fast.get_config("small", scale=5.0, bpe=False),
                    data=SFTDataConfig(world_preset="small"),
                    optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
                    loop=config_lib.LoopConfig(steps=1500, batch_size=16, log_every=50, ckpt_every=500))

@@ -46,6 +46,7 @@ def _channel_bound(tokenizer: fast.FastTokenizer) -> np.ndarray:
     ("representation", "polar"), ("scale", 0.0), ("scale", 1e6), ("vocab_size", 8),
     ("vocab_size", 10**6), ("vocab_size", 512.0), ("quantile_low", 0.5), ("quantile_high", 0.4),
     ("min_frequency", 0), ("alphabet_margin", -0.1), ("min_halfrange", 0.0), ("min_chord", -1.0),
+    ("bpe", 1),
 ])
 def test_config_validation_names_field(field, value):
   with pytest.raises(ValueError, match=f"FastConfig.{field}: expected .*got {value!r}"):
@@ -259,6 +260,26 @@ def test_save_load_round_trip(tok, data, tmp_path):
   np.testing.assert_array_equal(ids, ids2)
   np.testing.assert_array_equal(lengths, lengths2)
   np.testing.assert_array_equal(tok.decode_batch(ids, lengths)[0], back.decode_batch(ids, lengths)[0])
+
+
+def test_without_bpe_one_token_per_symbol(tok, data, tmp_path):
+  """bpe=False: ids are the alphabet's symbols, every trajectory is T * D ids, the numeric round trip
+  is the BPE tokenizer's (BPE only regroups symbols), and it saves and loads like the BPE one."""
+  plain = fast.fit(data[0], fast.get_config("tiny", bpe=False))
+  assert plain.num_tokens == plain.vocab_size == plain.alphabet_size < tok.vocab_size == 512
+  np.testing.assert_array_equal(plain.token_lengths, 1)
+  ids, lengths = plain.encode_batch(data[1])
+  np.testing.assert_array_equal(lengths, T * P)
+  np.testing.assert_array_equal(ids, plain.quantize(data[1])[0])  # id = symbol
+  traj, valid = plain.decode_batch(ids, lengths)
+  assert valid.all()
+  bpe_ids, bpe_lengths = tok.encode_batch(data[1])
+  assert bpe_lengths.mean() < T * P
+  np.testing.assert_allclose(traj, tok.decode_batch(bpe_ids, bpe_lengths)[0], atol=1e-6)
+  assert not plain.decode_batch(ids[:, :-1])[1].any()  # one symbol short: invalid, as with BPE
+  plain.save(tmp_path / "plain")
+  back = fast.load(tmp_path / "plain")
+  assert back.config.bpe is False and back.fingerprint == plain.fingerprint != tok.fingerprint
 
 
 def test_load_rejects_missing_and_tampered(tok, tmp_path):

@@ -39,6 +39,16 @@ def test_layout_ranges_are_disjoint_and_cover_the_vocabulary(vocab, fast_tok):
   assert vocab_lib.Vocab.from_dict(vocab.to_dict()) == vocab
 
 
+def test_fast_without_bpe_reserves_only_its_alphabet(fast_tok):
+  plain = fast.fit(synthetic.trajectories(512, seed=0), fast.get_config("tiny", bpe=False))
+  v = vocab_lib.Vocab.create(dt.TokenizerConfig(), plain, len(text.WORDS), horizon=2)
+  assert v.num_actions == plain.alphabet_size < fast_tok.config.vocab_size
+  assert v.size == v.action_offset + plain.alphabet_size and set(v.action_symbols) == {1}
+  dyn, ids, lengths = _data(plain)
+  y, _ = v.targets(dyn, ids, lengths)
+  assert bool(jnp.all(v.parse(jnp.asarray(y))["valid_format"]))
+
+
 @pytest.mark.parametrize("horizon", [0, 1, 2])
 def test_targets_follow_the_format_and_parse_back(fast_tok, horizon):
   v = vocab_lib.Vocab.create(dt.TokenizerConfig(), fast_tok, len(text.WORDS), horizon=horizon)
