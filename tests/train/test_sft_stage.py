@@ -6,6 +6,7 @@ import os
 import numpy as np
 import pytest
 
+from dynvla_jax.actions import fast
 from dynvla_jax.stages import sft
 from dynvla_jax.stages import tokenizer as tok_stage
 from dynvla_jax.train import loop
@@ -79,6 +80,18 @@ def test_without_cot_needs_no_tokenizer(tmp_path, ds):
   assert c.num_symbols == v.num_symbols and "symbol_embedding" in planner.params
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   assert "loss/dyn" in rows[0] and rows[0]["loss/dyn"] == 0.0  # no dynamics segment to learn
+
+
+def test_fast_without_bpe_end_to_end(tmp_path, ds):
+  """The `small` preset's FAST (no BPE): one action id per DCT symbol, the vocabulary reserves only the
+  alphabet, and the fitted tokenizer saved in the workdir is what the policy loads."""
+  wd = str(tmp_path / "plain")
+  s = sft.main(_cfg(2, cot="none", **{"fast.bpe": "false"}), wd, ds=ds)
+  assert np.isfinite(s["overall"]["pdms"]) and 0.0 <= s["validity"] <= 1.0
+  planner, _ = sft.load(wd)
+  tok = fast.load(os.path.join(wd, "fast"))
+  assert tok.config.bpe is False and planner.vocab.num_actions == tok.alphabet_size
+  assert set(planner.vocab.action_symbols) == {1}
 
 
 def test_sft_loss_falls_on_a_fixed_dataset(tmp_path, ds):
