@@ -200,7 +200,8 @@ def _plot(path: str, summary: dict[str, Any], config: ExperimentConfig) -> None:
   ax.set_xlabel("mean FAST tokens per trajectory (test split)")
   ax.set_ylabel("round-trip ADE (m, test split)")
   ax.set_yscale("log")
-  ax.set_title(f"FAST round trip: {summary['source']} / {config.world_preset}, V={config.fast.vocab_size}")
+  ids = f"V={config.fast.vocab_size}" if config.fast.bpe else "no BPE"
+  ax.set_title(f"FAST round trip: {summary['source']} / {config.world_preset}, {ids}")
   ax.grid(True, which="both", alpha=0.3)
   ax.legend(fontsize=7)
   fig.tight_layout()
@@ -237,6 +238,7 @@ def main(config: ExperimentConfig, workdir: str, overwrite: bool = False) -> dic
       "num_test": int(test.shape[0]),
       "representation": config.fast.representation,
       "vocab_size": config.fast.vocab_size,
+      "bpe": config.fast.bpe,  # False: one id per symbol, the ids per scale are its "num_tokens"
       "default_scale": config.fast.scale,
       "scales": rows,
       "default": default,
