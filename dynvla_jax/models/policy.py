@@ -78,8 +78,8 @@ class PolicyConfig:
   # symbols, and with BPE at scale 5 / 256 ids an action is ~3.6 ids of ~7 symbols each, so without it
   # the model has to count symbols implicitly (and where it miscounts, the plan does not decode).
   # Without BPE (the `small` preset's FAST) every id is one symbol and the target position already
-  # tells the count. The three tables
-  # below come from the vocabulary (``policy.vocab.Vocab``), as ``vocab_size`` does.
+  # tells the count. The three tables below come from the vocabulary (``policy.vocab.Vocab``), as
+  # ``vocab_size`` does.
   symbol_position: bool = False
   fast_offset: int = 0  # global id of FAST id 0
   fast_symbols: tuple[int, ...] = ()  # symbols held by each FAST id
