@@ -29,6 +29,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   p.add_argument("--vocab-size", type=int, default=None)
   p.add_argument("--no-bpe", action="store_true",
                  help="skip the BPE step: one token per DCT symbol (FastConfig.bpe=False)")
+  p.add_argument("--dim-scale", type=_floats, default=None,
+                 help="comma-separated per-dimension multipliers of the scale (FastConfig.dim_scale)")
   p.add_argument("--num-train", type=int, default=None, help="default: the world preset's num_train")
   p.add_argument("--num-test", type=int, default=None, help="default: the world preset's num_test")
   p.add_argument("--world-cache", default=None, help="world shard cache directory (read, filled if missing)")
@@ -40,7 +42,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
   args = parse_args(argv)
   fast_overrides = {k: v for k, v in (("scale", args.scale), ("representation", args.representation),
-                                      ("vocab_size", args.vocab_size)) if v is not None}
+                                      ("vocab_size", args.vocab_size), ("dim_scale", args.dim_scale))
+                    if v is not None}
   if args.no_bpe:
     fast_overrides["bpe"] = False
   overrides = {k: v for k, v in (("source", args.source), ("num_train", args.num_train),

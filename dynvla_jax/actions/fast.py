@@ -61,6 +61,13 @@ Precision note: with T = 8 and [-1, 1] normalization, a DCT coefficient spans on
 coefficient is ~1/57 of the data's range. This, not BPE, sets the round-trip error; ``scale`` trades
 it for tokens. At FAST's default scale 10 the world gives ADE ~0.20 m with ~4.6 tokens (max 14);
 ADE 0.1 m needs scale ~20 (~6.6 tokens, max 17), still far below the 24 of naive binning.
+
+Per-dimension steps (``FastConfig.dim_scale``, not in FAST): the normalization range of a dimension is
+set by its extremes, for the heading change the turns (~0.34 rad per 0.5 s step at the 99th
+percentile), so at scale 5 one step of its DC coefficient is a 0.19 rad change of the 4 s heading,
+coarser than the heading a lane-keeping plan on a gentle curve needs (0.2-0.4 rad). ``dim_scale``
+multiplies ``scale`` per dimension, refining one dimension's step and leaving the others' integers
+unchanged; without BPE the number of tokens stays 8 * D and only the alphabet can grow.
 """
 
 from __future__ import annotations
@@ -109,8 +116,15 @@ class FastConfig:
   # Step 5 on / off. False: no merges, every DCT symbol is a token of its own (T * D tokens per
   # trajectory, ids = the alphabet, at most ``vocab_size``); the FAST paper's "without BPE" ablation.
   bpe: bool = True
+  # Per-dimension multipliers of ``scale`` (empty: 1 for each of the D dimensions). FAST has one scale;
+  # a dimension whose 1st-99th percentile range is set by rare large values (the heading change, set by
+  # the turns) then gets a coarse step where most of the data lies (lane keeping on a curve). Its own
+  # multiplier refines that step without touching the other dimensions' (see the module docstring).
+  dim_scale: tuple[float, ...] = ()
 
   def __post_init__(self):
+    if isinstance(self.dim_scale, (list, tuple)):  # JSON lists and int tuples from the command line
+      object.__setattr__(self, "dim_scale", tuple(float(v) for v in self.dim_scale))
     _check(self.representation in REPRESENTATIONS, "representation", f"one of {REPRESENTATIONS}",
            self.representation)
     _check(isinstance(self.scale, (int, float)) and 0.1 <= self.scale <= 1000.0, "scale",
@@ -130,11 +144,20 @@ class FastConfig:
     _check(isinstance(self.min_chord, (int, float)) and 0.0 <= self.min_chord <= 5.0, "min_chord",
            "a number in [0, 5] (m)", self.min_chord)
     _check(isinstance(self.bpe, bool), "bpe", "a bool", self.bpe)
+    _check(isinstance(self.dim_scale, tuple) and len(self.dim_scale) in (0, self.dims)
+           and all(0.01 <= v <= 100.0 for v in self.dim_scale), "dim_scale",
+           f"() or {self.dims} numbers in [0.01, 100] (one per dimension of {self.representation!r})",
+           self.dim_scale)
 
   @property
   def dims(self) -> int:
     """D: channels encoded per pose."""
     return 2 if self.representation.endswith("_xy") else 3
+
+  @property
+  def scales(self) -> np.ndarray:
+    """float64 [D]: the factor each dimension's DCT coefficients are multiplied by before rounding."""
+    return self.scale * (np.asarray(self.dim_scale, np.float64) if self.dim_scale else np.ones(self.dims))
 
   @property
   def num_symbols(self) -> int:
@@ -341,7 +364,7 @@ class FastTokenizer:
     """Trajectories [B, 8, 3] -> real-valued scaled DCT coefficients [B, 8 * D], FAST order."""
     rep = to_representation(traj, self.config.representation)
     norm = (rep - self.centre) / self.halfrange
-    coeff = np.einsum("ft,btd->bfd", _DCT, norm) * self.config.scale
+    coeff = np.einsum("ft,btd->bfd", _DCT, norm) * self.config.scales
     # Row-major over [frequency, dimension]: all dimensions' lowest frequency first (FAST's order).
     return coeff.reshape(coeff.shape[0], -1)
 
@@ -360,7 +383,7 @@ class FastTokenizer:
     """Symbol integers [B, 8 * D] -> trajectories [B, 8, 3] float32 (inverse of ``quantize``)."""
     ints = np.asarray(ints, np.int64)
     coeff = (ints + self.min_int).astype(np.float64).reshape(-1, HORIZON, self.config.dims)
-    norm = np.einsum("ft,bfd->btd", _DCT, coeff / self.config.scale)
+    norm = np.einsum("ft,bfd->btd", _DCT, coeff / self.config.scales)
     rep = norm * self.halfrange + self.centre
     return from_representation(rep, self.config.representation, self.config.min_chord).astype(np.float32)
 
@@ -446,8 +469,11 @@ class FastTokenizer:
 
   def _meta(self) -> dict[str, Any]:
     config = self.config.to_dict()
-    if config["bpe"]:  # added after format 1: left out at its default, so older fingerprints still hold
+    # Fields added after format 1 are left out at their defaults, so older fingerprints still hold.
+    if config["bpe"]:
       del config["bpe"]
+    if not config["dim_scale"]:
+      del config["dim_scale"]
     return {
         "format_version": _FORMAT_VERSION,
         "config": config,
@@ -529,7 +555,7 @@ def fit(trajectories: Any, config: FastConfig) -> FastTokenizer:
   # Standing still (all channels 0) must round-trip exactly, or a car waiting at a red light decodes
   # as creeping forward. A constant signal only has a DC coefficient, sqrt(T) * scale * z0 for the
   # normalized zero z0, so nudge the centre (by at most half a rounding step) until that is an integer.
-  step = 1.0 / (math.sqrt(HORIZON) * config.scale)
+  step = 1.0 / (math.sqrt(HORIZON) * config.scales)
   z0 = np.round(-centre / halfrange / step) * step
   centre = -z0 * halfrange
   # Provisional tokenizer for the numeric path only (an empty BPE); the integer range comes from it.

@@ -51,8 +51,8 @@ class FastDecodeTables:
   token_sym: jax.Array  # int32 [num_tokens, width]: each token's symbol integers, -1 padded
   centre: jax.Array  # float32 [D]: normalization centre (value = normalized * halfrange + centre)
   halfrange: jax.Array  # float32 [D]: normalization half range (> 0)
+  scales: jax.Array  # float32 [D]: each dimension's DCT coefficients were multiplied by this
   min_int: int = struct.field(pytree_node=False)  # rounded coefficient that symbol 0 stands for
-  scale: float = struct.field(pytree_node=False)  # DCT coefficients were multiplied by this
   dims: int = struct.field(pytree_node=False)  # D: channels per pose
   num_symbols: int = struct.field(pytree_node=False)  # 8 * D: symbols (integers) per trajectory
   representation: str = struct.field(pytree_node=False)  # one of SUPPORTED_REPRESENTATIONS
@@ -89,8 +89,8 @@ def tables(tokenizer: fast.FastTokenizer) -> FastDecodeTables:
       token_sym=jnp.asarray(sym.astype(np.int32)),
       centre=jnp.asarray(np.asarray(tokenizer.centre, np.float32)),
       halfrange=jnp.asarray(np.asarray(tokenizer.halfrange, np.float32)),
+      scales=jnp.asarray(np.asarray(tokenizer.config.scales, np.float32)),
       min_int=int(tokenizer.min_int),
-      scale=float(tokenizer.config.scale),
       dims=int(tokenizer.config.dims),
       num_symbols=int(tokenizer.config.num_symbols),
       representation=rep,
@@ -147,7 +147,7 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: boo
   dct = jnp.asarray(fast.dct_matrix(fast.HORIZON), jnp.float32)
   # HIGHEST: the default float32 matmul precision on GPU / TPU (TF32 / bf16 passes, ~3 significant
   # digits) would put cm-level errors on 60 m plans.
-  norm = jnp.einsum("ft,bfd->btd", dct, coeff / t.scale, precision=jax.lax.Precision.HIGHEST)
+  norm = jnp.einsum("ft,bfd->btd", dct, coeff / t.scales, precision=jax.lax.Precision.HIGHEST)
   rep = norm * t.halfrange + t.centre
   if t.representation == "delta":
     rep = jnp.cumsum(rep, axis=1)

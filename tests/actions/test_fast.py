@@ -36,7 +36,7 @@ def _channel_bound(tokenizer: fast.FastTokenizer) -> np.ndarray:
   """Worst-case error [D] of one encoded channel value: rounding moves each of the T coefficients by at
   most 0.5 / scale (normalized units); the orthonormal inverse DCT keeps the error vector's norm, and
   one sample is at most that norm, sqrt(T) * 0.5 / scale."""
-  return math.sqrt(T) * 0.5 / tokenizer.config.scale * tokenizer.halfrange
+  return math.sqrt(T) * 0.5 / tokenizer.config.scales * tokenizer.halfrange
 
 
 # -- config ----------------------------------------------------------------------------------------
@@ -51,6 +51,14 @@ def _channel_bound(tokenizer: fast.FastTokenizer) -> np.ndarray:
 def test_config_validation_names_field(field, value):
   with pytest.raises(ValueError, match=f"FastConfig.{field}: expected .*got {value!r}"):
     fast.FastConfig(**{field: value})
+
+
+@pytest.mark.parametrize("value", [(1.0, 2.0), (1.0, 1.0, 0.0), (1.0, 1.0, 1e4)])
+def test_dim_scale_validation_names_the_expected_length(value):
+  with pytest.raises(ValueError, match=r"FastConfig.dim_scale: expected \(\) or 3 numbers in \[0.01, 100\]"):
+    fast.FastConfig(dim_scale=value)
+  with pytest.raises(ValueError, match=r"expected \(\) or 2 numbers"):
+    fast.FastConfig(representation="delta_xy", dim_scale=(1.0, 1.0, 2.0))
 
 
 def test_presets_and_overrides():
@@ -280,6 +288,37 @@ def test_without_bpe_one_token_per_symbol(tok, data, tmp_path):
   plain.save(tmp_path / "plain")
   back = fast.load(tmp_path / "plain")
   assert back.config.bpe is False and back.fingerprint == plain.fingerprint != tok.fingerprint
+
+
+def test_dim_scale_refines_one_dimension_only(data, tmp_path):
+  """dim_scale=(1, 1, 4): the heading channel's rounding step is 4x finer (its error bound too), the
+  position channels quantize exactly as without it, standing still stays exact, and the multipliers
+  are part of the saved identity (while leaving them out keeps the old fingerprint)."""
+  train, test = data
+  plain = fast.fit(train, fast.get_config("tiny", bpe=False))
+  fine = fast.fit(train, fast.get_config("tiny", bpe=False, dim_scale=[1, 1, 4]))  # a JSON list is accepted
+  assert fine.config.dim_scale == (1.0, 1.0, 4.0)
+  np.testing.assert_allclose(fine.config.scales, plain.config.scale * np.array([1.0, 1.0, 4.0]))
+  ints, clipped = fine.quantize(test)
+  ok = ~clipped & ~plain.quantize(test)[1]
+  exact = fast.to_representation(test[ok], "delta")
+  err = {name: np.abs(fast.to_representation(t.dequantize(t.quantize(test)[0])[ok].astype(np.float64), "delta")
+                      - exact) for name, t in (("plain", plain), ("fine", fine))}
+  assert np.all(err["fine"] <= _channel_bound(fine) + 1e-6)
+  assert _channel_bound(fine)[2] == pytest.approx(_channel_bound(plain)[2] / 4)
+  assert err["fine"][..., 2].mean() < 0.5 * err["plain"][..., 2].mean()
+  ints_plain = plain.quantize(test)[0].reshape(-1, T, 3)
+  np.testing.assert_array_equal((ints.reshape(-1, T, 3) + fine.min_int)[..., :2],
+                                (ints_plain + plain.min_int)[..., :2])  # x, y coefficients unchanged
+  assert fine.alphabet_size > plain.alphabet_size
+  still = np.zeros((1, T, P), np.float32)
+  np.testing.assert_allclose(fine.dequantize(fine.quantize(still)[0]), still, atol=1e-9)
+  fine.save(tmp_path / "fine")
+  back = fast.load(tmp_path / "fine")
+  assert back.config == fine.config and back.fingerprint == fine.fingerprint != plain.fingerprint
+  plain.save(tmp_path / "plain")
+  assert "dim_scale" not in json.loads((tmp_path / "plain" / fast.META_FILE).read_text())["config"]
+  assert json.loads((tmp_path / "fine" / fast.META_FILE).read_text())["config"]["dim_scale"] == [1.0, 1.0, 4.0]
 
 
 def test_load_rejects_missing_and_tampered(tok, tmp_path):

@@ -96,3 +96,11 @@ def test_cli(tmp_path, capsys):
   summary = json.loads((tmp_path / "summary.json").read_text())
   assert summary["default_scale"] == 20.0 and summary["scales"].keys() == {"10", "20"}
   assert '"ade_m"' in capsys.readouterr().out
+
+
+def test_cli_dim_scale_and_no_bpe_reach_the_saved_tokenizer(tmp_path):
+  fast_cli.main(["--preset", "tiny", "--workdir", str(tmp_path), "--source", "synthetic", "--num-train", "128",
+                 "--num-test", "32", "--scales", "10", "--no-bpe", "--dim-scale", "1,1,2"])
+  saved = fast.load(tmp_path / "tokenizer")
+  assert saved.config.bpe is False and saved.config.dim_scale == (1.0, 1.0, 2.0)
+  np.testing.assert_allclose(saved.config.scales, [10.0, 10.0, 20.0])

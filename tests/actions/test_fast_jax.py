@@ -61,11 +61,11 @@ def _single_symbol_ids(tokenizer, ids, lengths):
 def test_tables_pytree_and_statics(tok):
   t = fast_jax.tables(tok)
   leaves = jax.tree_util.tree_leaves(t)
-  assert len(leaves) == 4  # token_len, token_sym, centre, halfrange; the rest is static
+  assert len(leaves) == 5  # token_len, token_sym, centre, halfrange, scales; the rest is static
   assert t.token_len.dtype == np.int32 and t.token_sym.dtype == np.int32
   assert t.token_len.shape == (tok.num_tokens,) and t.num_tokens == tok.num_tokens
-  assert (t.min_int, t.scale, t.dims, t.num_symbols, t.representation) == (
-      tok.min_int, tok.config.scale, 3, 24, "delta")
+  np.testing.assert_array_equal(t.scales, np.full(3, tok.config.scale, np.float32))
+  assert (t.min_int, t.dims, t.num_symbols, t.representation) == (tok.min_int, 3, 24, "delta")
 
 
 def test_real_encodings_match_numpy(tok, data, decode_jit):
@@ -245,3 +245,12 @@ def test_relaxed_decoding_cuts_and_zero_pads_the_symbol_count(tok, data):
   _, v = tok.decode_batch(bad, n_one, relaxed=True)
   assert not v.any()
   assert not np.asarray(fast_jax.decode(t, bad, n_one, True)[1]).any()
+
+
+def test_dim_scale_matches_numpy(data, decode_jit):
+  """Per-dimension scales (FastConfig.dim_scale) reach the JAX decoder: it equals numpy's decode."""
+  fine = fast.fit(data[0], fast.get_config("tiny", bpe=False, dim_scale=(1.0, 2.0, 4.0)))
+  np.testing.assert_allclose(fast_jax.tables(fine).scales, fine.config.scales.astype(np.float32))
+  ids, lengths = fine.encode_batch(data[1])
+  _, valid = _assert_matches_numpy(fine, decode_jit, ids, lengths)
+  assert valid.all()
