@@ -15,7 +15,9 @@
 
 State lives in ``workdir/pipeline.json``: a finished stage is skipped on a rerun (unless its config
 overrides changed, then it runs again and resumes or refuses through its own config check), an
-interrupted one resumes from its last checkpoint. The progress display prints, per stage, which stage
+interrupted one resumes from its last checkpoint. The stages without a config of their own (evaluation,
+closed loop, report) rerun whenever an earlier stage finished again, and the report also when an
+ablation study's table changed (``--stages report`` after ``experiments.ablate``). The progress display prints, per stage, which stage
 runs, the elapsed time and an estimate of what is left (from the measured stage times of the preset,
 scaled by how fast this machine has been so far); each stage shows its own progress bar.
 
@@ -64,6 +66,9 @@ class Stage:
   # What determines the stage's result (resolved configs); None: everything before it (it reruns
   # whenever an earlier stage ran).
   config: Callable[["Context"], Any] | None
+  # A config-less stage's other inputs, e.g. files written outside the pipeline: a JSON-able digest of
+  # them (empty when there are none), which joins its fingerprint, so it reruns when they change.
+  inputs: Callable[["Context"], Any] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,6 +238,18 @@ def _report(ctx: Context) -> dict[str, Any]:
   return {"report": path}
 
 
+def _ablation_digests(workdir: str) -> dict[str, str]:
+  """sha256 of each ablation study's table (``experiments.ablate`` writes them; the report shows them)."""
+  from dynvla_jax.stages import ablate
+  out = {}
+  for name in ablate.STUDIES:
+    path = os.path.join(workdir, ablate.ABLATIONS, f"{name}.json")
+    if os.path.exists(path):
+      with open(path, "rb") as f:
+        out[name] = hashlib.sha256(f.read()).hexdigest()[:16]
+  return out
+
+
 STAGES: tuple[Stage, ...] = (
     Stage("world", "world preview", _world, lambda c: world_config(c)),
     Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config),
@@ -249,7 +266,7 @@ STAGES: tuple[Stage, ...] = (
           lambda c: [rft_config(c, "dynamics"), sft_config(c, "dynamics"), tokenizer_config(c)]),
     Stage("evaluation", "evaluation on the test split", _evaluation, None),
     Stage("closed_loop", "closed-loop driving (Bench2Drive-style)", _closed_loop, None),
-    Stage("report", "report", _report, None),
+    Stage("report", "report", _report, None, inputs=lambda c: _ablation_digests(c.workdir)),
 )
 STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)
 
@@ -293,6 +310,9 @@ def _fingerprint(ctx: Context, stage: Stage, earlier: Sequence[Any]) -> str:
   fingerprints and finish times (so it reruns after any of them ran)."""
   if stage.config is None:
     what: Any = list(earlier)
+    extra = stage.inputs(ctx) if stage.inputs is not None else None
+    if extra:  # left out when empty, so a workdir without such inputs keeps its fingerprints
+      what.append(extra)
   else:
     cfg = stage.config(ctx)
     what = [config_lib.to_dict(c) if dataclasses.is_dataclass(c) else c
@@ -359,12 +379,15 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
   selected = [s for s in STAGES if stages is None or s.name in stages]
   t_start = time.perf_counter()
   ran_now: dict[str, float] = {}
-  prints: list[tuple[str, str]] = []  # (stage, fingerprint) so far: what a config-less stage depends on
+  order = [s.name for s in STAGES]
   for i, stage in enumerate(selected):
     rec = state["stages"].get(stage.name, {})
-    earlier = [(n, f, state["stages"].get(n, {}).get("finished")) for n, f in prints]
+    # What a config-less stage depends on: every stage before it in the pipeline, whether selected
+    # this time or not, as recorded (fingerprint and finish time), so that `--stages report` alone
+    # still reruns the report after an earlier stage ran in another invocation.
+    earlier = [(n, state["stages"].get(n, {}).get("fingerprint"), state["stages"].get(n, {}).get("finished"))
+               for n in order[:order.index(stage.name)]]
     fp = _fingerprint(ctx, stage, earlier)
-    prints.append((stage.name, fp))
     head = f"[{preset} {i + 1}/{len(selected)}] {stage.name}"
     if rec.get("status") == "done" and rec.get("fingerprint") == fp:
       log(f"{head}: done ({_fmt(rec.get('seconds', 0))}), skipped")

@@ -248,3 +248,46 @@ def test_seeds_study_places_runs_and_summarises_the_orderings_over_seeds(tmp_pat
   assert ablate.seeds_findings(rows)[-1] == (
       "- Dynamics CoT + RFT (78.5 mean) is NOT the best trained row on average; against the next row, SFT w/o CoT "
       "+ RFT (79.5): -1.0 +- 2.8 (undecided: within one standard error of 0); DynVLA is the best row in 1 of 2 seeds.")
+
+
+def test_a_config_less_stage_run_alone_follows_earlier_runs_and_its_inputs(tmp_path, monkeypatch):
+  """`--stages c` alone: skipped while nothing changed, rerun after an earlier stage ran in another
+  invocation, and rerun when the files its ``inputs`` digest change (the report and the ablations)."""
+  calls, log = [], lambda _: None
+  wd = str(tmp_path / "run")
+  extra = tmp_path / "study.json"
+
+  def stages(knob):
+    a, b, c = _fake_stages(calls, knob=knob)
+    digest = lambda ctx: {"study": extra.read_text()} if extra.exists() else {}  # noqa: E731
+    return a, b, pipeline.Stage(c.name, c.title, c.run, None, inputs=digest)
+
+  monkeypatch.setattr(pipeline, "STAGES", stages({"a": 1}))
+  monkeypatch.setattr(pipeline, "STAGE_NAMES", ("a", "b", "c"))
+  pipeline.run("tiny", wd, log=log)
+  assert calls == ["a", "b", "c"]
+  calls.clear()
+  pipeline.run("tiny", wd, stages=["c"], log=log)
+  assert calls == []  # nothing before it changed
+  monkeypatch.setattr(pipeline, "STAGES", stages({"a": 2}))
+  pipeline.run("tiny", wd, stages=["a"], log=log)
+  pipeline.run("tiny", wd, stages=["c"], log=log)
+  assert calls == ["a", "c"]  # a ran in another invocation: c, run alone, follows
+  calls.clear()
+  extra.write_text("v1")
+  pipeline.run("tiny", wd, stages=["c"], log=log)
+  pipeline.run("tiny", wd, stages=["c"], log=log)
+  assert calls == ["c"]  # its input changed once
+  calls.clear()
+  pipeline.run("tiny", wd, log=log)
+  assert calls == []  # the full run agrees with the lone runs' fingerprints
+
+
+def test_report_fingerprint_follows_the_ablation_tables(tmp_path):
+  wd = tmp_path / "w"
+  assert pipeline._ablation_digests(str(wd)) == {}
+  (wd / "ablations").mkdir(parents=True)
+  (wd / "ablations" / "cot.json").write_text("{}")
+  first = pipeline._ablation_digests(str(wd))
+  (wd / "ablations" / "cot.json").write_text('{"rows": []}')
+  assert set(first) == {"cot"} and pipeline._ablation_digests(str(wd))["cot"] != first["cot"]
