@@ -320,6 +320,12 @@ def _fingerprint(ctx: Context, stage: Stage, earlier: Sequence[Any]) -> str:
   return hashlib.sha256(json.dumps([ctx.preset, what], sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def _same_json(a: Any, b: Any) -> bool:
+  """Whether two stage results are equal as pipeline.json stores them (tuples become lists)."""
+  dump = lambda x: json.dumps(x, sort_keys=True, default=str)  # noqa: E731
+  return dump(a) == dump(json.loads(dump(b)))
+
+
 def _fmt(seconds: float) -> str:
   seconds = max(0, int(round(seconds)))
   return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}" if seconds >= 3600 else \
@@ -404,9 +410,18 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
     result = stage.run(ctx)
     seconds = time.perf_counter() - t0
     ran_now[stage.name] = seconds
-    state["stages"][stage.name] = {"status": "done", "fingerprint": fp, "commit": state["commit"],
-                                   "started": state["stages"][stage.name]["started"], "finished": _now(),
-                                   "seconds": seconds, "result": result}
+    record = {"status": "done", "fingerprint": fp, "commit": state["commit"],
+              "started": state["stages"][stage.name]["started"], "finished": _now(), "seconds": seconds,
+              "result": result}
+    if rec.get("status") == "done" and _same_json(rec.get("result"), result):
+      # The same result as the finished run before (e.g. a training stage rerun after a config field was
+      # added, which found its checkpoint complete and only evaluated again): that run stays the record
+      # of how the result was made (commit, wall time); the rerun is noted beside it. "finished" is the
+      # rerun's, so the stages after it still rerun.
+      record.update(commit=rec.get("commit"), started=rec.get("started"), seconds=rec.get("seconds"),
+                    rerun={"commit": state["commit"], "seconds": seconds})
+      log(f"{head}: same result as its run at {str(rec.get('commit'))[:12]}, whose commit and time stay recorded")
+    state["stages"][stage.name] = record
     _write_state(workdir, state)
     log(f"{head}: finished in {_fmt(seconds)}")
   total = time.perf_counter() - t_start

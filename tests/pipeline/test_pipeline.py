@@ -291,3 +291,33 @@ def test_report_fingerprint_follows_the_ablation_tables(tmp_path):
   first = pipeline._ablation_digests(str(wd))
   (wd / "ablations" / "cot.json").write_text('{"rows": []}')
   assert set(first) == {"cot"} and pipeline._ablation_digests(str(wd))["cot"] != first["cot"]
+
+
+def test_a_rerun_with_the_same_result_keeps_the_record_of_the_run_that_made_it(tmp_path, monkeypatch):
+  """A finished stage rerun (its config changed) that returns the same result keeps the first run's
+  wall time and start as its record, with the rerun noted beside it; a different result replaces it."""
+  wd, log = str(tmp_path / "run"), lambda _: None
+  calls = []
+
+  def stages(knob, result):
+    def run_a(ctx):
+      calls.append("a")
+      return dict(result)
+    _, b, c = _fake_stages(calls)
+    return pipeline.Stage("a", "first", run_a, lambda ctx: dict(knob)), b, c
+
+  monkeypatch.setattr(pipeline, "STAGES", stages({"k": 1}, {"pdms": 0.5}))
+  pipeline.run("tiny", wd, log=log)
+  first = pipeline.read_state(wd)["stages"]["a"]
+  calls.clear()
+  monkeypatch.setattr(pipeline, "STAGES", stages({"k": 2}, {"pdms": 0.5}))  # e.g. a new config field
+  pipeline.run("tiny", wd, log=log)
+  assert calls == ["a", "c"]  # the stages after it still rerun
+  again = pipeline.read_state(wd)["stages"]["a"]
+  assert again["fingerprint"] != first["fingerprint"] and again["status"] == "done"
+  assert (again["seconds"], again["started"], again["commit"]) == (first["seconds"], first["started"], first["commit"])
+  assert set(again["rerun"]) == {"commit", "seconds"}
+  monkeypatch.setattr(pipeline, "STAGES", stages({"k": 3}, {"pdms": 0.6}))
+  pipeline.run("tiny", wd, log=log)
+  new = pipeline.read_state(wd)["stages"]["a"]
+  assert new["result"] == {"pdms": 0.6} and "rerun" not in new  # a new result: the rerun is its record
