@@ -17,9 +17,11 @@ State lives in ``workdir/pipeline.json``: a finished stage is skipped on a rerun
 overrides changed, then it runs again and resumes or refuses through its own config check), an
 interrupted one resumes from its last checkpoint. The stages without a config of their own (evaluation,
 closed loop, report) rerun whenever an earlier stage finished again, and the report also when an
-ablation study's table changed (``--stages report`` after ``experiments.ablate``). The progress display prints, per stage, which stage
-runs, the elapsed time and an estimate of what is left (from the measured stage times of the preset,
-scaled by how fast this machine has been so far); each stage shows its own progress bar.
+ablation study's table changed (``--stages report`` after ``experiments.ablate``). A rerun that
+reproduces a finished stage's result keeps the commit and wall time of the run that made it. The
+progress display prints, per stage, which stage runs, the elapsed time and an estimate of what is left
+(from the measured stage times of the preset, scaled by how fast this machine has been so far); each
+stage shows its own progress bar.
 
 Overrides are ``stage.key=value``: ``tokenizer.loop.steps=400``, ``sft.optim.peak_lr=2e-3`` (both SFT
 runs), ``sft_dynamics.horizon=1`` (one run), ``rft.grpo.group=4``, ``ego_mlp.loop.steps=100``.
