@@ -123,7 +123,8 @@ class FastConfig:
   dim_scale: tuple[float, ...] = ()
 
   def __post_init__(self):
-    if isinstance(self.dim_scale, (list, tuple)):  # JSON lists and int tuples from the command line
+    if isinstance(self.dim_scale, (list, tuple)) and all(isinstance(v, (int, float)) for v in self.dim_scale):
+      # JSON lists and int tuples from the command line; anything else is left for the check below
       object.__setattr__(self, "dim_scale", tuple(float(v) for v in self.dim_scale))
     _check(self.representation in REPRESENTATIONS, "representation", f"one of {REPRESENTATIONS}",
            self.representation)
@@ -145,7 +146,7 @@ class FastConfig:
            "a number in [0, 5] (m)", self.min_chord)
     _check(isinstance(self.bpe, bool), "bpe", "a bool", self.bpe)
     _check(isinstance(self.dim_scale, tuple) and len(self.dim_scale) in (0, self.dims)
-           and all(0.01 <= v <= 100.0 for v in self.dim_scale), "dim_scale",
+           and all(isinstance(v, float) and 0.01 <= v <= 100.0 for v in self.dim_scale), "dim_scale",
            f"() or {self.dims} numbers in [0.01, 100] (one per dimension of {self.representation!r})",
            self.dim_scale)
 

@@ -18,7 +18,7 @@ overrides changed, then it runs again and resumes or refuses through its own con
 interrupted one resumes from its last checkpoint. The stages without a config of their own (evaluation,
 closed loop, report) rerun whenever an earlier stage finished again, and the report also when an
 ablation study's table changed (``--stages report`` after ``experiments.ablate``). A rerun that
-reproduces a finished stage's result keeps the commit and wall time of the run that made it. The
+reproduces a finished configured stage's result keeps the commit and wall time of the run that made it. The
 progress display prints, per stage, which stage runs, the elapsed time and an estimate of what is left
 (from the measured stage times of the preset, scaled by how fast this machine has been so far); each
 stage shows its own progress bar.
@@ -415,11 +415,13 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
     record = {"status": "done", "fingerprint": fp, "commit": state["commit"],
               "started": state["stages"][stage.name]["started"], "finished": _now(), "seconds": seconds,
               "result": result}
-    if rec.get("status") == "done" and _same_json(rec.get("result"), result):
+    if stage.config is not None and rec.get("status") == "done" and _same_json(rec.get("result"), result):
       # The same result as the finished run before (e.g. a training stage rerun after a config field was
       # added, which found its checkpoint complete and only evaluated again): that run stays the record
       # of how the result was made (commit, wall time); the rerun is noted beside it. "finished" is the
-      # rerun's, so the stages after it still rerun.
+      # rerun's, so the stages after it still rerun. Config-less stages (evaluation, report) rerun
+      # because their inputs changed and rewrite their outputs with the current code, and a result as
+      # thin as the report's path says nothing about that, so their rerun is always the record.
       record.update(commit=rec.get("commit"), started=rec.get("started"), seconds=rec.get("seconds"),
                     rerun={"commit": state["commit"], "seconds": seconds})
       log(f"{head}: same result as its run at {str(rec.get('commit'))[:12]}, whose commit and time stay recorded")

@@ -53,7 +53,7 @@ def test_config_validation_names_field(field, value):
     fast.FastConfig(**{field: value})
 
 
-@pytest.mark.parametrize("value", [(1.0, 2.0), (1.0, 1.0, 0.0), (1.0, 1.0, 1e4)])
+@pytest.mark.parametrize("value", [(1.0, 2.0), (1.0, 1.0, 0.0), (1.0, 1.0, 1e4), (1.0, 1.0, "2")])
 def test_dim_scale_validation_names_the_expected_length(value):
   with pytest.raises(ValueError, match=r"FastConfig.dim_scale: expected \(\) or 3 numbers in \[0.01, 100\]"):
     fast.FastConfig(dim_scale=value)

@@ -317,6 +317,7 @@ def test_a_rerun_with_the_same_result_keeps_the_record_of_the_run_that_made_it(t
   assert again["fingerprint"] != first["fingerprint"] and again["status"] == "done"
   assert (again["seconds"], again["started"], again["commit"]) == (first["seconds"], first["started"], first["commit"])
   assert set(again["rerun"]) == {"commit", "seconds"}
+  assert "rerun" not in pipeline.read_state(wd)["stages"]["c"]  # a config-less stage's rerun is its record
   monkeypatch.setattr(pipeline, "STAGES", stages({"k": 3}, {"pdms": 0.6}))
   pipeline.run("tiny", wd, log=log)
   new = pipeline.read_state(wd)["stages"]["a"]
