@@ -84,10 +84,18 @@ class SFTDataConfig:
 @dataclasses.dataclass(frozen=True)
 class SFTLossConfig:
   act: float = 1.0  # lambda_act: weight of the action segment's NLL (paper: 1.0)
+  # Ordinal soft targets for the action ids (not in the paper, which uses one-hot targets): the target of
+  # an action position becomes a Gaussian of this width (in FAST integer steps) over the neighbouring
+  # action ids, so a plan one rounding step away is penalised less than one ten steps away. 0 = one-hot.
+  # Needs FAST without BPE, where action id i is the rounded DCT coefficient min_int + i.
+  act_smoothing: float = 0.0
 
   def __post_init__(self):
     if self.act <= 0:
       raise ValueError(f"SFTLossConfig.act: expected a weight > 0, got {self.act!r}")
+    if not self.act_smoothing >= 0:
+      raise ValueError(f"SFTLossConfig.act_smoothing: expected a width >= 0 (FAST integer steps), got "
+                       f"{self.act_smoothing!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +162,9 @@ class SFTConfig:
     if self.model.image_size != (w.image_height, w.image_width):
       raise ValueError(f"SFTConfig.model.image_size: expected {(w.image_height, w.image_width)} of world "
                        f"preset {self.data.world_preset!r}, got {self.model.image_size}")
+    if self.loss.act_smoothing > 0 and self.fast.bpe and not self.data.fast_dir:
+      raise ValueError(f"SFTConfig.loss.act_smoothing={self.loss.act_smoothing}: expected fast.bpe=False "
+                       f"(ordinal soft targets need one rounded DCT coefficient per action id), got fast.bpe=True")
 
   @property
   def k(self) -> int:
@@ -429,12 +440,39 @@ def train_indices(n: int, step: int, batch_size: int, seed: int) -> np.ndarray:
   return out
 
 
-def segment_losses(logits: jax.Array, targets: jax.Array, segments: jax.Array) -> dict[str, jax.Array]:
-  """Mean NLL and token accuracy of each segment (dynamics 1, actions 2) from logits [B, L, V]."""
+def ordinal_targets(vocab: vocab_lib.Vocab, sigma: float) -> np.ndarray:
+  """float32 [V, V]: row t is the training target of id t (``SFTLossConfig.act_smoothing``).
+
+  Action ids get a Gaussian of width ``sigma`` over the action ids (normalised, so each row sums to 1);
+  every other id, and every id when ``sigma`` is 0, keeps its one-hot row.
+  """
+  if sigma > 0 and any(n != 1 for n in vocab.action_symbols):
+    raise ValueError(f"SFTLossConfig.act_smoothing={sigma}: expected FAST without BPE (one ordinal symbol "
+                     f"per action id), got ids holding {sorted(set(vocab.action_symbols))} symbols; set "
+                     f"fast.bpe=False or act_smoothing=0")
+  out = np.eye(vocab.size, dtype=np.float32)
+  if sigma > 0:
+    a = np.arange(vocab.num_actions, dtype=np.float64)
+    g = np.exp(-0.5 * ((a[:, None] - a[None, :]) / sigma) ** 2)
+    lo = vocab.action_offset
+    out[lo:lo + vocab.num_actions, lo:lo + vocab.num_actions] = g / g.sum(axis=1, keepdims=True)
+  return out
+
+
+def segment_losses(logits: jax.Array, targets: jax.Array, segments: jax.Array,
+                   soft_targets: jax.Array | None = None) -> dict[str, jax.Array]:
+  """Mean NLL and token accuracy of each segment (dynamics 1, actions 2) from logits [B, L, V].
+
+  With ``soft_targets`` ([V, V], ``ordinal_targets``) the NLL is the cross-entropy against row
+  ``targets`` of it instead of against the one-hot target.
+  """
   logp = jax.nn.log_softmax(logits, axis=-1)
   # One-hot rather than an integer gather: XLA's CPU backend constant-folds the gather's index
   # arithmetic slowly for large vocabularies (seen in stage 1).
-  nll = -jnp.sum(jax.nn.one_hot(targets, logits.shape[-1], dtype=logp.dtype) * logp, axis=-1)
+  target = jax.nn.one_hot(targets, logits.shape[-1], dtype=logp.dtype)
+  if soft_targets is not None:
+    target = target @ soft_targets.astype(logp.dtype)
+  nll = -jnp.sum(target * logp, axis=-1)
   correct = (jnp.argmax(logits, axis=-1) == targets).astype(jnp.float32)
   out = {}
   for name, s in (("dyn", 1), ("act", 2)):
@@ -448,6 +486,8 @@ def segment_losses(logits: jax.Array, targets: jax.Array, segments: jax.Array) -
 def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: policy_lib.PolicyConfig,
               assets: dict[str, Any]) -> loop.Task:
   model = policy_lib.Policy(model_cfg)
+  soft = (jnp.asarray(ordinal_targets(vocab, cfg.loss.act_smoothing)) if cfg.loss.act_smoothing > 0
+          else None)
 
   def init(rng):
     return policy_lib.init(model_cfg, rng), {}
@@ -455,7 +495,7 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
   def loss_fn(params, extra, batch: SFTBatch, rng):
     del extra, rng
     logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, batch.targets)
-    m = segment_losses(logits, batch.targets, batch.segments)
+    m = segment_losses(logits, batch.targets, batch.segments, soft)
     loss = m["loss/dyn"] + cfg.loss.act * m["loss/act"] if cfg.k else cfg.loss.act * m["loss/act"]
     return loss, {"metrics": m}
 

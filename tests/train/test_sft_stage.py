@@ -3,10 +3,13 @@
 import json
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dynvla_jax.actions import fast
+from dynvla_jax.policy import vocab as vocab_lib
 from dynvla_jax.stages import sft
 from dynvla_jax.stages import tokenizer as tok_stage
 from dynvla_jax.train import loop
@@ -86,12 +89,56 @@ def test_fast_without_bpe_end_to_end(tmp_path, ds):
   """The `small` preset's FAST (no BPE): one action id per DCT symbol, the vocabulary reserves only the
   alphabet, and the fitted tokenizer saved in the workdir is what the policy loads."""
   wd = str(tmp_path / "plain")
-  s = sft.main(_cfg(2, cot="none", **{"fast.bpe": "false"}), wd, ds=ds)
+  # (With the ordinal soft action targets, which need it.)
+  s = sft.main(_cfg(2, cot="none", **{"fast.bpe": "false", "loss.act_smoothing": "1.0"}), wd, ds=ds)
   assert np.isfinite(s["overall"]["pdms"]) and 0.0 <= s["validity"] <= 1.0
+  assert json.load(open(os.path.join(wd, "config.json")))["loss"]["act_smoothing"] == 1.0
   planner, _ = sft.load(wd)
   tok = fast.load(os.path.join(wd, "fast"))
   assert tok.config.bpe is False and planner.vocab.num_actions == tok.alphabet_size
   assert set(planner.vocab.action_symbols) == {1}
+
+
+def _vocab(symbols=(1,) * 6):
+  return vocab_lib.Vocab(num_words=3, dyn_low=(0,), dyn_high=(4,), num_dynamics=4, num_actions=len(symbols),
+                         action_symbols=tuple(symbols), num_symbols=24)
+
+
+def test_ordinal_targets_spread_only_over_action_ids():
+  v = _vocab()
+  t = sft.ordinal_targets(v, 1.0)
+  lo = v.action_offset
+  np.testing.assert_allclose(t.sum(axis=1), 1.0, rtol=1e-6)
+  np.testing.assert_array_equal(t[:lo], np.eye(v.size, dtype=np.float32)[:lo])  # specials, words, dynamics
+  assert np.all(t[lo:, :lo] == 0)  # an action target never leaks onto EOA or a dynamics id
+  row = t[lo + 2, lo:]
+  assert np.argmax(row) == 2 and row[1] == pytest.approx(row[3]) and row[1] > row[0] > row[5] > 0
+  np.testing.assert_array_equal(sft.ordinal_targets(v, 0.0), np.eye(v.size, dtype=np.float32))
+  with pytest.raises(ValueError, match="without BPE"):  # BPE ids are not ordinal
+    sft.ordinal_targets(_vocab((1, 1, 2, 1, 3, 1)), 1.0)
+
+
+def test_segment_losses_with_soft_targets():
+  v = _vocab()
+  logits = jax.random.normal(jax.random.key(0), (2, 5, v.size))
+  targets = jnp.asarray([[v.action_offset, v.action_offset + 3, vocab_lib.EOA, 0, 0]] * 2)
+  segments = jnp.asarray([[2, 2, 2, 0, 0]] * 2, jnp.int8)
+  soft = sft.ordinal_targets(v, 0.7)
+  m = sft.segment_losses(logits, targets, segments, jnp.asarray(soft))
+  logp = np.asarray(jax.nn.log_softmax(logits, axis=-1))
+  want = -np.mean([np.sum(soft[t] * logp[b, i]) for b in range(2) for i, t in enumerate(targets[b, :3])])
+  assert float(m["loss/act"]) == pytest.approx(want, rel=1e-5)
+  hard = sft.segment_losses(logits, targets, segments)
+  np.testing.assert_allclose(sft.segment_losses(logits, targets, segments, jnp.eye(v.size))["loss/act"],
+                             hard["loss/act"], rtol=1e-6)
+  assert float(m["acc/act"]) == float(hard["acc/act"])  # accuracy stays the argmax's
+
+
+def test_act_smoothing_config_errors():
+  with pytest.raises(ValueError, match="act_smoothing"):
+    _cfg(2, **{"loss.act_smoothing": "-1"})
+  with pytest.raises(ValueError, match="fast.bpe=False"):
+    _cfg(2, **{"loss.act_smoothing": "1.0", "fast.bpe": "true"})
 
 
 def test_sft_loss_falls_on_a_fixed_dataset(tmp_path, ds):
