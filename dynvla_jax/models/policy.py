@@ -261,12 +261,19 @@ class Policy(nn.Module):
     return self.head(self.ln_final(h)).astype(jnp.float32)
 
   # Teacher forcing ---------------------------------------------------------------------------------
-  def __call__(self, images: jax.Array, text: jax.Array, ego_state: jax.Array, targets: jax.Array
-               ) -> jax.Array:
-    """Logits [B, L, V] (float32) predicting ``targets`` [B, L] from the prefix and targets[:, :-1]."""
+  def __call__(self, images: jax.Array, text: jax.Array, ego_state: jax.Array, targets: jax.Array,
+               inputs: jax.Array | None = None) -> jax.Array:
+    """Logits [B, L, V] (float32) predicting ``targets`` [B, L] from the prefix and targets[:, :-1].
+
+    ``inputs`` [B, L - 1], when given, is fed instead of targets[:, :-1] (e.g. a corrupted copy).
+    """
     c = self.config
     length = targets.shape[1]
-    inputs = targets[:, :-1]
+    if inputs is None:
+      inputs = targets[:, :-1]
+    elif inputs.shape != (targets.shape[0], length - 1):
+      raise ValueError(f"Policy: expected inputs of shape {(targets.shape[0], length - 1)} (targets[:, :-1]), "
+                       f"got {inputs.shape}")
     symbols = self.symbol_counts(inputs) if c.symbol_position else None
     x = jnp.concatenate([self.embed_prefix(images, text, ego_state),
                          self.embed_targets(inputs, jnp.arange(length - 1), symbols)], axis=1)

@@ -195,6 +195,10 @@ class Vocab:
       lo[0], hi[0] = BOA, BOA + 1
     return lo, hi
 
+  def slot_windows(self) -> tuple[np.ndarray, np.ndarray]:
+    """int64 [max_len] each: the [low, high) global-id window of each position of y (-1 where free)."""
+    return self._slot_tables()
+
   def allowed_next(self, position: jax.Array, remaining: jax.Array) -> jax.Array:
     """Bool [B, size]: the ids the format admits at ``position`` (int []) of y.
 

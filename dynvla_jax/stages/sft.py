@@ -89,6 +89,11 @@ class SFTLossConfig:
   # action ids, so a plan one rounding step away is penalised less than one ten steps away. 0 = one-hot.
   # Needs FAST without BPE, where action id i is the rounded DCT coefficient min_int + i.
   act_smoothing: float = 0.0
+  # CoT input noise (not in the paper, which feeds the true CoT tokens): under teacher forcing each CoT
+  # token *fed* to the model is replaced, with this probability, by a uniform id of its slot (the targets
+  # stay the true ones). At inference the actions follow the model's own CoT, errors included; this
+  # teaches them not to trust a CoT token blindly (a cheap form of scheduled sampling). 0 = off.
+  cot_input_noise: float = 0.0
 
   def __post_init__(self):
     if self.act <= 0:
@@ -96,6 +101,9 @@ class SFTLossConfig:
     if not self.act_smoothing >= 0:
       raise ValueError(f"SFTLossConfig.act_smoothing: expected a width >= 0 (FAST integer steps), got "
                        f"{self.act_smoothing!r}")
+    if not 0.0 <= self.cot_input_noise <= 1.0:
+      raise ValueError(f"SFTLossConfig.cot_input_noise: expected a probability in [0, 1], got "
+                       f"{self.cot_input_noise!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -459,6 +467,18 @@ def ordinal_targets(vocab: vocab_lib.Vocab, sigma: float) -> np.ndarray:
   return out
 
 
+def corrupt_cot_inputs(targets: jax.Array, segments: jax.Array, low: jax.Array, high: jax.Array,
+                       rate: float, rng: jax.Array) -> jax.Array:
+  """Teacher-forced inputs targets[:, :-1] [B, L - 1] with each CoT token (segment 1) replaced, with
+  probability ``rate``, by a uniform id of its slot window [low, high) (``Vocab.slot_windows``, [L])."""
+  k_pick, k_id = jax.random.split(rng)
+  pick = (segments == 1) & (jax.random.uniform(k_pick, targets.shape) < rate)
+  low = jnp.asarray(low, targets.dtype)
+  high = jnp.maximum(jnp.asarray(high, targets.dtype), low + 1)  # free positions: never picked
+  ids = jax.random.randint(k_id, targets.shape, low[None], high[None], dtype=targets.dtype)
+  return jnp.where(pick, ids, targets)[:, :-1]
+
+
 def segment_losses(logits: jax.Array, targets: jax.Array, segments: jax.Array,
                    soft_targets: jax.Array | None = None) -> dict[str, jax.Array]:
   """Mean NLL and token accuracy of each segment (dynamics 1, actions 2) from logits [B, L, V].
@@ -492,9 +512,15 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
   def init(rng):
     return policy_lib.init(model_cfg, rng), {}
 
+  noise = cfg.loss.cot_input_noise if cfg.k else 0.0
+  windows = vocab.slot_windows()
+
   def loss_fn(params, extra, batch: SFTBatch, rng):
-    del extra, rng
-    logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, batch.targets)
+    del extra
+    inputs = (corrupt_cot_inputs(batch.targets, batch.segments, *windows, noise, rng) if noise > 0
+              else None)
+    logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, batch.targets,
+                         inputs)
     m = segment_losses(logits, batch.targets, batch.segments, soft)
     loss = m["loss/dyn"] + cfg.loss.act * m["loss/act"] if cfg.k else cfg.loss.act * m["loss/act"]
     return loss, {"metrics": m}

@@ -58,6 +58,23 @@ def test_kv_cache_equals_full_recomputation_token_for_token(setup, constrained):
   np.testing.assert_array_equal(np.asarray(a.length), np.asarray(b.length))
 
 
+def test_teacher_forcing_with_explicit_inputs(setup):
+  """``inputs`` replaces targets[:, :-1] as what is fed: the same ids give the same logits; a changed id
+  changes only the logits at and after it (causal targets); a wrong shape is a clear error."""
+  vocab, cfg, params, obs, txt = setup
+  model = policy_lib.Policy(cfg)
+  y = jnp.asarray(np.random.default_rng(1).integers(0, vocab.size, (B, vocab.max_len)), jnp.int32)
+  args = (jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state), y)
+  base = model.apply({"params": params}, *args)
+  np.testing.assert_array_equal(model.apply({"params": params}, *args, y[:, :-1]), base)
+  changed = y[:, :-1].at[:, 5].set((y[:, 5] + 1) % vocab.size)
+  out = model.apply({"params": params}, *args, changed)
+  np.testing.assert_allclose(out[:, :6], base[:, :6], atol=1e-5)  # logit i reads inputs < i
+  assert not np.allclose(out[:, 6:], base[:, 6:], atol=1e-5)
+  with pytest.raises(ValueError, match="inputs of shape"):
+    model.apply({"params": params}, *args, y)
+
+
 def test_logps_are_the_teacher_forced_log_probs(setup):
   vocab, cfg, params, obs, txt = setup
   gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, constrained=True), key=3)

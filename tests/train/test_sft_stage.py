@@ -46,7 +46,7 @@ def _cfg(steps, **kw):
 
 def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
   wd = str(tmp_path / "sft")
-  s1 = sft.main(_cfg(2, tokenizer_dir=tok_dir, horizon="1"), wd, ds=ds)
+  s1 = sft.main(_cfg(2, tokenizer_dir=tok_dir, horizon="1", **{"loss.cot_input_noise": "0.3"}), wd, ds=ds)
   assert s1["training"]["resumed_from"] == 0 and s1["training"]["num_traces"] == 1
   summary = json.load(open(os.path.join(wd, "summary.json")))
   assert summary["cot"] == "dynamics" and summary["horizon"] == 1 and summary["count"] == 8
@@ -60,14 +60,15 @@ def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
   assert 0.0 < summary["constant_velocity"]["pdms"] <= 1.0
   assert os.path.exists(os.path.join(wd, "fast", "fast_tokenizer.json"))
   assert any(f.startswith("sft_train_32_") for f in os.listdir(os.path.join(wd, "data")))
-  s2 = sft.main(_cfg(4, tokenizer_dir=tok_dir, horizon="1"), wd, ds=ds)  # more steps: resume
+  s2 = sft.main(_cfg(4, tokenizer_dir=tok_dir, horizon="1", **{"loss.cot_input_noise": "0.3"}), wd,
+                ds=ds)  # more steps: resume
   assert s2["training"]["resumed_from"] == 2
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   assert [r["step"] for r in rows] == [2, 4] and all(np.isfinite(r["loss/dyn"]) for r in rows)
   planner, assets = sft.load(wd)
   assert assets["stage"] == "sft" and planner.vocab.horizon == 1 and planner.vocab.max_len == 1 + 8 + 2 + 25
   with pytest.raises(ValueError, match="different config"):  # a changed horizon is not a resume
-    sft.main(_cfg(6, tokenizer_dir=tok_dir, horizon="2"), wd, ds=ds)
+    sft.main(_cfg(6, tokenizer_dir=tok_dir, horizon="2", **{"loss.cot_input_noise": "0.3"}), wd, ds=ds)
 
 
 def test_without_cot_needs_no_tokenizer(tmp_path, ds):
@@ -134,11 +135,35 @@ def test_segment_losses_with_soft_targets():
   assert float(m["acc/act"]) == float(hard["acc/act"])  # accuracy stays the argmax's
 
 
+def test_cot_input_noise_replaces_only_cot_tokens_within_their_slot():
+  v = vocab_lib.Vocab(num_words=3, dyn_low=(0, 0, 4, 4), dyn_high=(4, 4, 8, 8), num_dynamics=8, num_actions=6,
+                      action_symbols=(1,) * 6, num_symbols=24, horizon=2)
+  dyn = np.tile(np.array([[1, 2, 5, 6, 3, 0, 7, 4]], np.int32), (64, 1))
+  acts = np.tile(np.arange(24, dtype=np.int32) % 6, (64, 1))
+  y, seg = v.targets(dyn, acts, np.full(64, 24))
+  low, high = v.slot_windows()
+  y, seg = jnp.asarray(y), jnp.asarray(seg)
+  same = sft.corrupt_cot_inputs(y, seg, low, high, 0.0, jax.random.key(0))
+  np.testing.assert_array_equal(same, y[:, :-1])
+  noisy = np.asarray(sft.corrupt_cot_inputs(y, seg, low, high, 1.0, jax.random.key(0)))
+  cot = np.asarray(seg[:, :-1]) == 1
+  np.testing.assert_array_equal(noisy[~cot], np.asarray(y)[:, :-1][~cot])  # actions, BOA, padding kept
+  pos = np.broadcast_to(np.arange(noisy.shape[1]), noisy.shape)
+  assert np.all((noisy[cot] >= low[pos[cot]]) & (noisy[cot] < high[pos[cot]]))  # ego ids stay ego ids
+  assert np.mean(noisy[cot] != np.asarray(y)[:, :-1][cot]) > 0.5  # BOD / EOD windows hold one id each
+  half = np.asarray(sft.corrupt_cot_inputs(y, seg, low, high, 0.5, jax.random.key(1)))
+  changed = np.mean(half[cot] != np.asarray(y)[:, :-1][cot])
+  assert 0.2 < changed < 0.5, changed
+  np.testing.assert_array_equal(half, sft.corrupt_cot_inputs(y, seg, low, high, 0.5, jax.random.key(1)))
+
+
 def test_act_smoothing_config_errors():
   with pytest.raises(ValueError, match="act_smoothing"):
     _cfg(2, **{"loss.act_smoothing": "-1"})
   with pytest.raises(ValueError, match="fast.bpe=False"):
     _cfg(2, **{"loss.act_smoothing": "1.0", "fast.bpe": "true"})
+  with pytest.raises(ValueError, match="cot_input_noise"):
+    _cfg(2, **{"loss.cot_input_noise": "1.5"})
 
 
 def test_sft_loss_falls_on_a_fixed_dataset(tmp_path, ds):
