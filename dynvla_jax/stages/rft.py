@@ -377,6 +377,33 @@ def load_sft(sft_dir: str) -> tuple[planner_lib.Planner, dict[str, Any], sft.SFT
 OUTPUTS = ("summary.json", "fast")
 
 
+def _check_same_sft(recorded: dict[str, Any] | None, sft_cfg: sft.SFTConfig, sft_dir: str) -> None:
+  """ValueError when the SFT run at ``sft_dir`` was trained with another config than the one this RFT
+  run started from (it was retrained in place). Evaluation settings, the world cache and fields that
+  cannot change that SFT run's training are ignored; a run that recorded nothing is not checked."""
+  if recorded is None:
+    return
+  ignore = set(sft.inert_keys(sft_cfg))
+  keep = lambda k: not k.startswith("eval.") and k != "data.world_cache_dir" and k not in ignore  # noqa: E731
+  def leaves(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
+    out = {}
+    for k, v in d.items():
+      if isinstance(v, dict):
+        out.update(leaves(v, f"{prefix}{k}."))
+      else:
+        out[f"{prefix}{k}"] = json.dumps(v, sort_keys=True, default=str)  # tuples and lists alike
+    return out
+
+  old = {k: v for k, v in leaves(recorded).items() if keep(k)}
+  new = {k: v for k, v in leaves(json.loads(json.dumps(config_lib.to_dict(sft_cfg), default=str))).items()
+         if keep(k)}
+  changed = {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
+  if changed:
+    raise ValueError(f"--sft {sft_dir!r} now holds an SFT run of another config than the one this RFT run "
+                     f"started from {changed} (recorded, now); move this RFT workdir aside or pass "
+                     f"--overwrite to fine-tune the new SFT policy afresh")
+
+
 def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
          ds: dataset.DrivingDataset | None = None, mesh: jax.sharding.Mesh | None = None) -> dict[str, Any]:
   """Fine-tune (or resume) in ``workdir`` from ``config.data.sft_dir``; evaluate on test; write summary.json.
@@ -389,9 +416,12 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
   if sft_cfg.data.world_preset != config.world_preset:
     raise ValueError(f"RFTConfig.world_preset: expected the SFT run's world preset "
                      f"{sft_cfg.data.world_preset!r}, got {config.world_preset!r}")
-  loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS,
-                      resumable=loop.RESUMABLE_KEYS + sft.eval_keys(config))
+  resumed = loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS,
+                                 resumable=loop.RESUMABLE_KEYS + sft.eval_keys(config))
   sft_dir = config.data.sft_dir
+  if resumed:  # the run must continue from the SFT policy it started from
+    old_assets, _ = checkpoints.load_assets(workdir)
+    _check_same_sft(old_assets.get("stage_config"), sft_cfg, sft_dir)
   # A self-contained workdir: the FAST tokenizer travels with the fine-tuned policy.
   fast_src = sft_assets["fast_dir"] if os.path.isabs(sft_assets["fast_dir"]) else os.path.join(
       sft_dir, sft_assets["fast_dir"])

@@ -657,6 +657,12 @@ def eval_keys(config: Any) -> tuple[str, ...]:
   return tuple(k for k in config_lib.flatten(config) if k.startswith("eval."))
 
 
+def inert_keys(config: SFTConfig) -> tuple[str, ...]:
+  """Fields that cannot change this config's training: the CoT input noise of a run without a CoT (so a
+  finished ``--cot none`` run is reused when only that changes)."""
+  return ("loss.cot_input_noise",) if config.k == 0 else ()
+
+
 def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
             ds: dataset.DrivingDataset | None = None) -> dict[str, Any]:
   """Tokenizer, FAST, vocabulary, model config and the SFT data of ``config`` (what train and eval need).
@@ -700,7 +706,7 @@ def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
   """
   t_start = time.perf_counter()
   resumed = loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS,
-                      resumable=loop.RESUMABLE_KEYS + eval_keys(config))
+                      resumable=loop.RESUMABLE_KEYS + eval_keys(config) + inert_keys(config))
   if resumed:  # the run must continue with the token layout it started with
     old_assets, _ = checkpoints.load_assets(workdir)
     _, _, ident = load_tokenizer(config)

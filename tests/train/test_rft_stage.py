@@ -149,6 +149,25 @@ def test_stage_trains_evaluates_resumes_and_checks_its_input(tmp_path, sft_dir, 
     rft.main(rft.get_config("tiny", **RFT), str(tmp_path / "bad2"), ds=ds)
 
 
+def test_resume_refuses_an_sft_run_retrained_in_place():
+  """An RFT run resumes only from the SFT config it started from (recorded as its ``stage_config``)."""
+  from dynvla_jax.train import config as config_lib
+  cfg = sft.get_config("tiny", **SFT)
+  rec = json.loads(json.dumps(config_lib.to_dict(cfg), default=str))  # as the checkpoint assets hold it
+  rft._check_same_sft(rec, cfg, "S")  # the same run
+  rft._check_same_sft(None, cfg, "S")  # an RFT run from before the record: not checked
+  rft._check_same_sft(rec, sft.get_config("tiny", **{**SFT, "eval.batch_size": "4",
+                                                    "data.world_cache_dir": "/elsewhere"}), "S")
+  # Without a CoT the CoT input noise does not change the SFT run.
+  rft._check_same_sft(rec, sft.get_config("tiny", **SFT, **{"loss.cot_input_noise": "0.5"}), "S")
+  with pytest.raises(ValueError, match=r"another config .*loop.steps"):
+    rft._check_same_sft(rec, sft.get_config("tiny", **{**SFT, "loop.steps": "4"}), "S")
+  dyn = sft.get_config("tiny", **{**SFT, "cot": "dynamics", "data.tokenizer_dir": "T"})
+  rec_dyn = json.loads(json.dumps(config_lib.to_dict(dyn), default=str))
+  with pytest.raises(ValueError, match="loss.cot_input_noise"):
+    rft._check_same_sft(rec_dyn, dataclasses.replace(dyn, loss=sft.SFTLossConfig(cot_input_noise=0.5)), "S")
+
+
 def test_non_finite_loss_stops_with_the_last_good_checkpoint(tmp_path, sft_dir, ds):
   planner, _ = sft.load(sft_dir)
   ctx = rft.Contexts.from_samples(sft.load_samples(ds, "test", 4))

@@ -84,6 +84,10 @@ def test_without_cot_needs_no_tokenizer(tmp_path, ds):
   assert c.num_symbols == v.num_symbols and "symbol_embedding" in planner.params
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   assert "loss/dyn" in rows[0] and rows[0]["loss/dyn"] == 0.0  # no dynamics segment to learn
+  # Without a CoT the CoT input noise changes nothing, so the finished run is reused, not refused.
+  again = sft.main(_cfg(2, cot="none", **{"model.symbol_position": "true", "loss.cot_input_noise": "0.5"}),
+                   wd, ds=ds)
+  assert again["training"]["resumed_from"] == 2 and again["overall"] == s["overall"]
 
 
 def test_fast_without_bpe_end_to_end(tmp_path, ds):
