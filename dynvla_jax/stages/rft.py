@@ -379,8 +379,9 @@ OUTPUTS = ("summary.json", "fast")
 
 def _check_same_sft(recorded: dict[str, Any] | None, sft_cfg: sft.SFTConfig, sft_dir: str) -> None:
   """ValueError when the SFT run at ``sft_dir`` was trained with another config than the one this RFT
-  run started from (it was retrained in place). Evaluation settings, the world cache and fields that
-  cannot change that SFT run's training are ignored; a run that recorded nothing is not checked."""
+  run started from (it was retrained in place). Evaluation settings, the world cache, fields that cannot
+  change that SFT run's training and fields the record lacks are ignored; a run that recorded nothing is
+  not checked."""
   if recorded is None:
     return
   ignore = set(sft.inert_keys(sft_cfg))
@@ -397,7 +398,8 @@ def _check_same_sft(recorded: dict[str, Any] | None, sft_cfg: sft.SFTConfig, sft
   old = {k: v for k, v in leaves(recorded).items() if keep(k)}
   new = {k: v for k, v in leaves(json.loads(json.dumps(config_lib.to_dict(sft_cfg), default=str))).items()
          if keep(k)}
-  changed = {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
+  # Only fields both configs have: one missing from the record was added to the code since (at its default).
+  changed = {k: (old[k], new[k]) for k in sorted(set(old) & set(new)) if old[k] != new[k]}
   if changed:
     raise ValueError(f"--sft {sft_dir!r} now holds an SFT run of another config than the one this RFT run "
                      f"started from {changed} (recorded, now); move this RFT workdir aside or pass "
