@@ -219,8 +219,9 @@ def _small() -> SFTConfig:
   # as was no BPE at scale 10 (75.3).
   # CoT input noise 0.5 (not in the paper): half the teacher-forced CoT tokens are fed as random ids
   # of their slot, so the actions learn to read the images past a wrong CoT token. Measured on one
-  # machine (Dynamics CoT, test split, seeds 0 / 1): PDMS 77.5 / 76.8 against 74.7 / 75.7 without it
-  # (`emergency_brake` 25.6 / 26.8 against 15.9 / 19.9); RFT on the seed-0 run: 79.0 against 77.2.
+  # machine (Dynamics CoT, test split, seeds 0 / 1 / 2): PDMS 77.5 / 76.8 / 75.9 against 74.7 / 75.7 /
+  # 75.9 without it (`emergency_brake` 25.6 / 26.8 / 18.5 against 15.9 / 19.9 / 17.9); RFT on the
+  # seed-0 run: 79.0 against 77.2.
   return SFTConfig(model=_model("small", "S"), fast=fast.get_config("small", scale=5.0, bpe=False),
                    data=SFTDataConfig(world_preset="small"), loss=SFTLossConfig(cot_input_noise=0.5),
                    optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
