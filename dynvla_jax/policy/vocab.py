@@ -179,7 +179,7 @@ class Vocab:
     return y.astype(np.int32), seg
 
   # Format (JAX, traceable) ---------------------------------------------------------------------------
-  def _slot_tables(self) -> tuple[np.ndarray, np.ndarray]:
+  def slot_windows(self) -> tuple[np.ndarray, np.ndarray]:
     """Per position of y: the [low, high) global-id window of a fixed-kind position (-1 = free)."""
     lo = np.full(self.max_len, -1, np.int64)
     hi = np.full(self.max_len, -1, np.int64)
@@ -195,10 +195,6 @@ class Vocab:
       lo[0], hi[0] = BOA, BOA + 1
     return lo, hi
 
-  def slot_windows(self) -> tuple[np.ndarray, np.ndarray]:
-    """int64 [max_len] each: the [low, high) global-id window of each position of y (-1 where free)."""
-    return self._slot_tables()
-
   def allowed_next(self, position: jax.Array, remaining: jax.Array) -> jax.Array:
     """Bool [B, size]: the ids the format admits at ``position`` (int []) of y.
 
@@ -206,7 +202,7 @@ class Vocab:
     position): an action id is admitted only if it fits, EOA only when none remain (or at the cap, so
     that a sequence always ends), PAD once the sequence is over.
     """
-    lo_t, hi_t = self._slot_tables()
+    lo_t, hi_t = self.slot_windows()
     ids = jnp.arange(self.size)
     lo = jnp.asarray(lo_t)[jnp.minimum(position, self.max_len - 1)]
     hi = jnp.asarray(hi_t)[jnp.minimum(position, self.max_len - 1)]
@@ -231,7 +227,7 @@ class Vocab:
     length = y.shape[-1]
     if length > self.max_len:
       raise ValueError(f"y: expected at most max_len={self.max_len} tokens, got {length}")
-    lo_t, hi_t = self._slot_tables()
+    lo_t, hi_t = self.slot_windows()
     lo, hi = jnp.asarray(lo_t[:length]), jnp.asarray(hi_t[:length])
     a0 = self.action_start
     fixed_ok = jnp.all(jnp.where(lo >= 0, (y >= lo) & (y < hi), True), axis=-1) if length >= a0 else \

@@ -379,27 +379,15 @@ OUTPUTS = ("summary.json", "fast")
 
 def _check_same_sft(recorded: dict[str, Any] | None, sft_cfg: sft.SFTConfig, sft_dir: str) -> None:
   """ValueError when the SFT run at ``sft_dir`` was trained with another config than the one this RFT
-  run started from (it was retrained in place). Evaluation settings, the world cache, fields that cannot
-  change that SFT run's training and fields the record lacks are ignored; a run that recorded nothing is
-  not checked."""
+  run started from (it was retrained in place). Evaluation settings, the world cache and fields that
+  cannot change that SFT run's training are ignored; a field the record lacks (added to the code since)
+  counts at its default; a run that recorded nothing is not checked."""
   if recorded is None:
     return
-  ignore = set(sft.inert_keys(sft_cfg))
-  keep = lambda k: not k.startswith("eval.") and k != "data.world_cache_dir" and k not in ignore  # noqa: E731
-  def leaves(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
-    out = {}
-    for k, v in d.items():
-      if isinstance(v, dict):
-        out.update(leaves(v, f"{prefix}{k}."))
-      else:
-        out[f"{prefix}{k}"] = json.dumps(v, sort_keys=True, default=str)  # tuples and lists alike
-    return out
-
-  old = {k: v for k, v in leaves(recorded).items() if keep(k)}
-  new = {k: v for k, v in leaves(json.loads(json.dumps(config_lib.to_dict(sft_cfg), default=str))).items()
-         if keep(k)}
-  # Only fields both configs have: one missing from the record was added to the code since (at its default).
-  changed = {k: (old[k], new[k]) for k in sorted(set(old) & set(new)) if old[k] != new[k]}
+  skip = set(sft.eval_keys(sft_cfg)) | set(sft.inert_keys(sft_cfg)) | {"data.world_cache_dir"}
+  # As ``loop.prepare_workdir`` compares configs: a field the record lacks takes its default.
+  changed = {k: v for k, v in config_lib.diff(config_lib.from_dict(sft.SFTConfig, recorded), sft_cfg).items()
+             if k not in skip}
   if changed:
     raise ValueError(f"--sft {sft_dir!r} now holds an SFT run of another config than the one this RFT run "
                      f"started from {changed} (recorded, now); move this RFT workdir aside or pass "

@@ -161,7 +161,7 @@ def test_resume_refuses_an_sft_run_retrained_in_place():
   # Without a CoT the CoT input noise does not change the SFT run.
   rft._check_same_sft(rec, sft.get_config("tiny", **SFT, **{"loss.cot_input_noise": "0.5"}), "S")
   older = json.loads(json.dumps(rec))
-  del older["loss"]["act_smoothing"]  # recorded before the field existed: it is not compared
+  del older["loss"]["act_smoothing"]  # recorded before the field existed: it counts at its default
   rft._check_same_sft(older, cfg, "S")
   with pytest.raises(ValueError, match=r"another config .*loop.steps"):
     rft._check_same_sft(rec, sft.get_config("tiny", **{**SFT, "loop.steps": "4"}), "S")
