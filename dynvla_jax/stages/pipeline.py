@@ -34,12 +34,12 @@ import datetime
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
 from typing import Any, Callable, Mapping, Sequence
 
-import numpy as np
 
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.world import config as wconfig
@@ -171,11 +171,12 @@ def fit_fast(ctx: Context) -> dict[str, Any]:
   cfg = config_lib.override(sft_config(ctx, "dynamics"), {"data.fast_dir": ""})
   w = cfg.world_config()
   own = ctx.path("fast")
-  if os.path.exists(os.path.join(own, fast.META_FILE)):
-    tok = fast.load(own)
-  else:
+  tok = fast.load(own) if os.path.exists(os.path.join(own, fast.META_FILE)) else None
+  if tok is None or tok.config != cfg.fast:  # none yet, or fitted with other settings: (re)fit
+    if tok is not None:
+      shutil.rmtree(own)
     samples = sft.load_samples(sft.world_dataset(cfg), "train", cfg.data.num_train or w.num_train)
-    tok = sft.fit_or_load_fast(cfg, ctx.workdir, np.asarray(samples.trajectory, np.float64))
+    tok = sft.fit_or_load_fast(cfg, ctx.workdir, samples)
   return {"fingerprint": tok.fingerprint, "config": config_lib.to_dict(cfg.fast)}
 
 

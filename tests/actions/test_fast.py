@@ -378,3 +378,65 @@ def test_property_smooth_round_trip(prop_tok, traj):
     rep = prop_tok.config.representation
     err = np.abs(fast.to_representation(rec[None], rep) - fast.to_representation(traj[None], rep))
     assert np.all(err <= _channel_bound(prop_tok) + 1e-5)
+
+
+# Kinematic prior (FastConfig.prior) -------------------------------------------------------------------
+def test_kinematic_prior_is_the_constant_turn_rate_rollout():
+  ego = np.array([[10.0, 0.0, 1.0, 0.0, 0.3], [8.0, 6.0, 0.0, 0.0, 0.0], [12.0, 0.0, 0.0, 0.0, -1e-9],
+                  [0.0, 0.0, 0.0, 0.0, 0.5]])
+  p = fast.kinematic_prior(ego)
+  assert p.shape == (4, T, P)
+  t = fast.POSE_DT * np.arange(1, T + 1)
+  np.testing.assert_allclose(p[0, :, 0], 10.0 / 0.3 * np.sin(0.3 * t), rtol=1e-9)  # a circle of radius v / w
+  np.testing.assert_allclose(p[0, :, 1], 10.0 / 0.3 * (1 - np.cos(0.3 * t)), rtol=1e-9)
+  np.testing.assert_allclose(p[0, :, 2], 0.3 * t, rtol=1e-12)
+  np.testing.assert_allclose(p[1], np.stack([10.0 * t, 0 * t, 0 * t], -1), atol=1e-12)  # |v| straight ahead
+  np.testing.assert_allclose(p[2, :, 0], 12.0 * t, rtol=1e-9)  # w -> 0 has no 0 / 0
+  assert np.all(np.isfinite(p)) and np.all(p[3, :, :2] == 0)  # standing, turning in place
+  # numeric integration of the same motion agrees
+  steps = 4000
+  h = np.cumsum(np.full(steps, 0.3 * 4.0 / steps)) - 0.3 * 4.0 / steps / 2
+  x, y = np.cumsum(10.0 * np.cos(h) * 4.0 / steps), np.cumsum(10.0 * np.sin(h) * 4.0 / steps)
+  np.testing.assert_allclose(p[0, -1, :2], [x[-1], y[-1]], rtol=1e-5)
+  assert np.all(fast.kinematic_prior(ego, "none") == 0)
+  with pytest.raises(ValueError, match="prior"):
+    fast.kinematic_prior(ego, "ctra")
+
+
+def test_prior_round_trip_and_ego_state_checks(data):
+  train, test = data
+  cfg = fast.get_config("tiny", bpe=False, scale=10.0, prior="ctrv")
+  tok = fast.fit(train, cfg, synthetic.ego_states(train))
+  plain = fast.fit(train, fast.get_config("tiny", bpe=False, scale=10.0))
+  ego = synthetic.ego_states(test)
+  res = fast.round_trip_errors(tok, test, ego)
+  assert res["invalid_share"] == 0.0
+  assert res["ade_m"] <= fast.round_trip_errors(plain, test)["ade_m"] * 1.5
+  ids, lengths = tok.encode_batch(test, ego_state=ego)
+  # What is encoded is the offset from the prior: the plain tokenizer fitted on the offsets gives the same ids.
+  offsets = fast.fit(train - fast.kinematic_prior(synthetic.ego_states(train)), fast.get_config("tiny", bpe=False, scale=10.0))
+  np.testing.assert_array_equal(ids, offsets.encode_batch(test - fast.kinematic_prior(ego))[0])
+  # Decoding adds the prior back, so the same ids under another ego state give another plan.
+  rec, valid = tok.decode_batch(ids, lengths, ego_state=ego)
+  moved, _ = tok.decode_batch(ids, lengths, ego_state=ego * np.array([1.2, 1, 1, 1, 1]))
+  assert valid.all() and np.abs(moved[..., 0] - rec[..., 0]).max() > 1.0
+  assert tok.decode(ids[0, :lengths[0]], ego[0])[1] and np.allclose(
+      tok.decode(ids[0, :lengths[0]], ego[0])[0], rec[0], atol=1e-6)
+  # Invalid ids still give the stand-still fallback (zeros), not the prior.
+  bad, ok = tok.decode_batch(np.full((2, 3), 10_000), ego_state=ego[:2])
+  assert not ok.any() and np.all(bad == 0)
+  # A standing car stays put exactly.
+  still = np.zeros((1, T, P))
+  s_ids, s_len = tok.encode_batch(still, ego_state=np.zeros((1, 5)))
+  np.testing.assert_allclose(tok.decode_batch(s_ids, s_len, ego_state=np.zeros((1, 5)))[0], 0.0, atol=1e-6)
+  for call in (lambda: tok.encode_batch(test), lambda: tok.decode_batch(ids, lengths),
+               lambda: fast.fit(train, cfg), lambda: tok.decode(ids[0])):
+    with pytest.raises(ValueError, match="ego_state.*prior|prior.*ego"):
+      call()
+  with pytest.raises(ValueError, match=r"ego_state: expected finite ego states \[256, 5\]"):
+    tok.encode_batch(test, ego_state=ego[:, :4])
+  with pytest.raises(ValueError, match="prior"):
+    fast.get_config("tiny", prior="cv")
+  # Saved and loaded with its prior; without one the fingerprint is what it was before the field existed.
+  assert tok.fingerprint != offsets.fingerprint
+  assert "prior" not in json.loads(json.dumps(plain._meta()))["config"]
