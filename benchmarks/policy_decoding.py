@@ -51,8 +51,7 @@ from dynvla_jax.world import text
 
 def random_planner(preset: str, horizon: int, seed: int = 0) -> planner_lib.Planner:
   cfg = sft.get_config(preset)
-  train = synthetic.trajectories(2048, seed=seed)
-  tok = fast.fit(train, cfg.fast, synthetic.ego_states(train))
+  tok = fast.fit(synthetic.trajectories(2048, seed=seed), cfg.fast)
   vocab = vocab_lib.Vocab.create(dt.TokenizerConfig(), tok, len(text.WORDS), horizon)
   model_cfg = dataclasses.replace(cfg.model, vocab_size=vocab.size, max_len=vocab.max_len)
   params = policy_lib.init(model_cfg, jax.random.key(seed))

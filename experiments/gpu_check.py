@@ -105,8 +105,7 @@ def _policy_setup(preset: str, force_cpu: bool):
   from dynvla_jax.world import text
 
   cfg = sft.get_config(preset, **({"model.dtype": "bfloat16"} if force_cpu else {}))
-  train = synthetic.trajectories(512)
-  fast_tok = fast.fit(train, cfg.fast, synthetic.ego_states(train))
+  fast_tok = fast.fit(synthetic.trajectories(512), cfg.fast)
   tok_model = tok_stage.get_config(preset).model
   layout = dt.TokenizerConfig(**{f: getattr(tok_model, f) for f in ("n_ego", "n_env", "m_ego", "m_env",
                                                                     "decouple")})

@@ -59,9 +59,6 @@ class ExperimentConfig:
   def __post_init__(self):
     _check(isinstance(self.fast, fast.FastConfig), "fast", "a FastConfig", type(self.fast).__name__)
     _check(self.source in SOURCES, "source", f"one of {SOURCES}", self.source)
-    _check(self.fast.prior == "none", "fast.prior",
-           "'none' (this study measures trajectories alone; a kinematic prior needs their ego states, "
-           "see stages.sft)", self.fast.prior)
     for f in ("num_train", "num_test"):
       v = getattr(self, f)
       _check(v is None or (isinstance(v, int) and v >= 2), f, "None or an int >= 2", v)

@@ -62,16 +62,6 @@ coefficient is ~1/57 of the data's range. This, not BPE, sets the round-trip err
 it for tokens. At FAST's default scale 10 the world gives ADE ~0.20 m with ~4.6 tokens (max 14);
 ADE 0.1 m needs scale ~20 (~6.6 tokens, max 17), still far below the 24 of naive binning.
 
-Kinematic prior (``FastConfig.prior``, not in FAST or the paper). ``"ctrv"`` encodes the plan's offset
-from what the ego state alone predicts: driving on at the current speed |v| and yaw rate w for 4 s
-(constant turn rate and velocity, poses x = |v| sin(w t) / w, y = |v| (1 - cos(w t)) / w, heading w t).
-The tokens then carry what the scene changes (brake, yield, turn in) rather than the product of speed and
-yaw rate, which a classifier over FAST ids reads off the ego state less precisely than a regressor does.
-Encoding and decoding then take the ego state [B, 5] (vx, vy, ax, ay, yaw rate); the fallback plan stays
-"stand still" (all zeros), not the prior. Measured on the `small` world (scale 5, no BPE, delta): CTRV
-on its own scores PDMS 51.7 (`lane_follow` 95.8), and the expert's plans round-trip at 94.1 with the
-prior against 94.0 without (`lane_follow` 98.2 / 94.5).
-
 Per-dimension steps (``FastConfig.dim_scale``, not in FAST): the normalization range of a dimension is
 set by its extremes, for the heading change the turns (~0.34 rad per 0.5 s step at the 99th
 percentile), so at scale 5 one step of its DC coefficient is a 0.19 rad change of the 4 s heading,
@@ -95,9 +85,6 @@ from tokenizers import Tokenizer, models, trainers
 from dynvla_jax import checks
 
 HORIZON = 8  # poses per trajectory (NAVSIM: 8 poses at 0.5 s)
-POSE_DT = 0.5  # s between poses
-EGO_STATE_DIM = 5  # (vx, vy, ax, ay, yaw_rate), what the kinematic prior reads
-PRIORS: tuple[str, ...] = ("none", "ctrv")  # FastConfig.prior; see the module docstring
 POSE_DIM = 3  # (x, y, heading)
 REPRESENTATIONS: tuple[str, ...] = ("absolute", "absolute_xy", "delta", "delta_xy")
 # Integers are mapped to code points of the Unicode private-use area: never whitespace, never a
@@ -134,10 +121,6 @@ class FastConfig:
   # the turns) then gets a coarse step where most of the data lies (lane keeping on a curve). Its own
   # multiplier refines that step without touching the other dimensions' (see the module docstring).
   dim_scale: tuple[float, ...] = ()
-  # What the tokens are relative to (not in FAST): "none" encodes the plan itself, "ctrv" its offset from
-  # driving on at the ego state's speed and yaw rate (``kinematic_prior``). With a prior, fit / encode /
-  # decode need the ego state.
-  prior: str = "none"
 
   def __post_init__(self):
     if isinstance(self.dim_scale, (list, tuple)) and all(isinstance(v, (int, float)) for v in self.dim_scale):
@@ -162,7 +145,6 @@ class FastConfig:
     _check(isinstance(self.min_chord, (int, float)) and 0.0 <= self.min_chord <= 5.0, "min_chord",
            "a number in [0, 5] (m)", self.min_chord)
     _check(isinstance(self.bpe, bool), "bpe", "a bool", self.bpe)
-    _check(self.prior in PRIORS, "prior", f"one of {PRIORS}", self.prior)
     _check(isinstance(self.dim_scale, tuple) and len(self.dim_scale) in (0, self.dims)
            and all(isinstance(v, float) and 0.01 <= v <= 100.0 for v in self.dim_scale), "dim_scale",
            f"() or {self.dims} numbers in [0.01, 100] (one per dimension of {self.representation!r})",
@@ -183,9 +165,9 @@ class FastConfig:
     """T * D: integers per trajectory, and the longest possible token sequence."""
     return HORIZON * self.dims
 
-  def create(self, trajectories: Any, ego_state: Any = None) -> "FastTokenizer":
+  def create(self, trajectories: Any) -> "FastTokenizer":
     """The tokenizer this config fits on ``trajectories`` [N, 8, 3] (same as ``fit``)."""
-    return fit(trajectories, self, ego_state)
+    return fit(trajectories, self)
 
   def replace(self, **overrides: Any) -> "FastConfig":
     """A copy with some fields changed; an unknown field is a ValueError naming the valid ones."""
@@ -301,45 +283,6 @@ def fallback_trajectory() -> np.ndarray:
   return np.zeros((HORIZON, POSE_DIM), np.float32)
 
 
-def kinematic_prior(ego_state: Any, prior: str = "ctrv", xp: Any = np) -> Any:
-  """The plan [B, 8, 3] that ``prior`` predicts from ego states [B, 5] (numpy, or jax.numpy as ``xp``).
-
-  ``"ctrv"``: constant speed |(vx, vy)| and yaw rate w, closed form (exact for w -> 0 too):
-  x = |v| t sinc(w t / pi), y = |v| w t^2 / 2 sinc(w t / 2 pi)^2, heading w t. ``"none"``: all zeros.
-  """
-  if prior not in PRIORS:
-    raise ValueError(f"prior: expected one of {PRIORS}, got {prior!r}")
-  speed = xp.hypot(ego_state[..., 0], ego_state[..., 1])[..., None]
-  w = ego_state[..., 4][..., None]
-  t = POSE_DT * xp.arange(1, HORIZON + 1, dtype=speed.dtype)
-  if prior == "none":
-    return xp.zeros(speed.shape[:-1] + (HORIZON, POSE_DIM), speed.dtype)
-  wt = w * t
-  x = speed * t * xp.sinc(wt / math.pi)
-  y = speed * wt * t / 2 * xp.sinc(wt / (2 * math.pi)) ** 2
-  return xp.stack([x, y, wt], axis=-1)
-
-
-def _prior_plans(config: FastConfig, ego_state: Any, batch: int) -> np.ndarray | None:
-  """float64 [B, 8, 3]: the config's prior for ``ego_state`` (None without a prior, where it is ignored)."""
-  ego = _prior_ego(config, ego_state, batch)
-  return None if ego is None else kinematic_prior(ego, config.prior)
-
-
-def _prior_ego(config: FastConfig, ego_state: Any, batch: int) -> np.ndarray | None:
-  """``ego_state`` as float64 [B, 5], checked, when the config has a prior (else None: it is ignored)."""
-  if config.prior == "none":
-    return None
-  if ego_state is None:
-    raise ValueError(f"ego_state: FastConfig.prior={config.prior!r} encodes plans relative to the ego state; "
-                     f"expected ego states [{batch}, {EGO_STATE_DIM}], got None")
-  ego = np.asarray(ego_state, np.float64)
-  if ego.shape != (batch, EGO_STATE_DIM) or not np.all(np.isfinite(ego)):
-    raise ValueError(f"ego_state: expected finite ego states [{batch}, {EGO_STATE_DIM}] (one per trajectory), "
-                     f"got shape {list(ego.shape)}")
-  return ego
-
-
 def _check_trajectories(traj: Any) -> np.ndarray:
   traj = np.asarray(traj)
   if traj.ndim != 3 or traj.shape[1:] != (HORIZON, POSE_DIM):
@@ -426,50 +369,42 @@ class FastTokenizer:
     # Row-major over [frequency, dimension]: all dimensions' lowest frequency first (FAST's order).
     return coeff.reshape(coeff.shape[0], -1)
 
-  def quantize(self, trajectories: Any, ego_state: Any = None) -> tuple[np.ndarray, np.ndarray]:
+  def quantize(self, trajectories: Any) -> tuple[np.ndarray, np.ndarray]:
     """Trajectories [B, 8, 3] -> symbol integers [B, 8 * D] in [0, alphabet_size), and clipped [B].
 
     ``clipped[b]`` is True when a coefficient of trajectory b fell outside the alphabet and was clamped
-    to its edge (the round trip of that trajectory is then not exact to the rounding step). ``ego_state``
-    [B, 5]: required with a prior (``FastConfig.prior``), ignored without.
+    to its edge (the round trip of that trajectory is then not exact to the rounding step).
     """
-    traj = _check_trajectories(trajectories)
-    prior = _prior_plans(self.config, ego_state, traj.shape[0])
-    coeff = self._coefficients(traj if prior is None else traj - prior)
+    coeff = self._coefficients(_check_trajectories(trajectories))
     ints = np.rint(coeff).astype(np.int64) - self.min_int  # np.rint rounds half to even
     clipped = np.any((ints < 0) | (ints >= self.alphabet_size), axis=1)
     return np.clip(ints, 0, self.alphabet_size - 1), clipped
 
-  def dequantize(self, ints: np.ndarray, ego_state: Any = None) -> np.ndarray:
+  def dequantize(self, ints: np.ndarray) -> np.ndarray:
     """Symbol integers [B, 8 * D] -> trajectories [B, 8, 3] float32 (inverse of ``quantize``)."""
     ints = np.asarray(ints, np.int64)
     coeff = (ints + self.min_int).astype(np.float64).reshape(-1, HORIZON, self.config.dims)
     norm = np.einsum("ft,bfd->btd", _DCT, coeff / self.config.scales)
     rep = norm * self.halfrange + self.centre
-    traj = from_representation(rep, self.config.representation, self.config.min_chord)
-    prior = _prior_plans(self.config, ego_state, traj.shape[0])
-    return (traj if prior is None else traj + prior).astype(np.float32)
+    return from_representation(rep, self.config.representation, self.config.min_chord).astype(np.float32)
 
   # -- tokens -------------------------------------------------------------------------------------
 
-  def encode(self, trajectory: Any, ego_state: Any = None) -> list[int]:
-    """One trajectory [8, 3] (and, with a prior, its ego state [5]) -> BPE ids in [0, vocab_size); at
-    most 8 * D of them."""
+  def encode(self, trajectory: Any) -> list[int]:
+    """One trajectory [8, 3] -> BPE ids, each in [0, vocab_size); at most 8 * D of them."""
     traj = np.asarray(trajectory)
     if traj.shape != (HORIZON, POSE_DIM):
       raise ValueError(f"trajectory: expected shape [{HORIZON}, {POSE_DIM}], got {traj.shape}")
-    ids, lengths = self.encode_batch(traj[None], ego_state=None if ego_state is None else np.asarray(ego_state)[None])
+    ids, lengths = self.encode_batch(traj[None])
     return ids[0, :lengths[0]].tolist()
 
-  def encode_batch(self, trajectories: Any, pad_id: int = -1, ego_state: Any = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+  def encode_batch(self, trajectories: Any, pad_id: int = -1) -> tuple[np.ndarray, np.ndarray]:
     """Trajectories [B, 8, 3] -> (ids int32 [B, 8 * D] padded with ``pad_id``, lengths int32 [B]).
 
     The width is fixed at 8 * D, the longest possible sequence (every token holds >= 1 symbol), so
-    batches from different splits stack and jitted consumers see one shape. ``ego_state`` [B, 5]: required
-    with a prior, ignored without.
+    batches from different splits stack and jitted consumers see one shape.
     """
-    ints, _ = self.quantize(trajectories, ego_state)
+    ints, _ = self.quantize(trajectories)
     encodings = self.bpe.encode_batch(_symbols(ints), add_special_tokens=False)
     ids = np.full((len(encodings), self.config.num_symbols), pad_id, np.int32)
     lengths = np.zeros(len(encodings), np.int32)
@@ -478,34 +413,30 @@ class FastTokenizer:
       lengths[b] = len(enc.ids)
     return ids, lengths
 
-  def decode(self, ids: Any, ego_state: Any = None) -> tuple[np.ndarray, bool]:
-    """BPE ids (and, with a prior, the ego state [5]) -> (trajectory float32 [8, 3], valid). Never raises
-    on the ids (a missing or malformed ego state with a prior is a ValueError).
+  def decode(self, ids: Any) -> tuple[np.ndarray, bool]:
+    """BPE ids -> (trajectory float32 [8, 3], valid). Never raises.
 
     Anything that is not a 1-D sequence of integers in [0, num_tokens) whose tokens hold exactly
     8 * D symbols gives ``(fallback_trajectory(), False)``.
     """
     arr = _as_int_array(ids, ndim=1)
     if arr is None or arr.size == 0:
-      _prior_ego(self.config, None if ego_state is None else np.asarray(ego_state)[None], 1)
       return fallback_trajectory(), False
-    traj, valid = self.decode_batch(arr[None], ego_state=None if ego_state is None else np.asarray(ego_state)[None])
+    traj, valid = self.decode_batch(arr[None])
     return traj[0], bool(valid[0])
 
-  def decode_batch(self, ids: Any, lengths: Any = None, relaxed: bool = False, ego_state: Any = None
+  def decode_batch(self, ids: Any, lengths: Any = None, relaxed: bool = False
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Ids [B, L] (first ``lengths[b]`` of row b; all L if None) -> (float32 [B, 8, 3], valid bool [B]).
 
     Vectorized over the batch; never raises on bad ids (invalid rows get the fallback trajectory). A
     malformed ``ids`` array (not 2-D, not integers) makes every row invalid. ``relaxed``: a row of in-range
     ids holding more or fewer than 8 * D symbols is truncated / zero-padded to 8 * D and decoded (openpi's
-    and LeRobot's ``relaxed_decoding`` for pi0-FAST) instead of being invalid. ``ego_state`` [B, 5]:
-    required with a prior (a missing or malformed one is a ValueError), ignored without.
+    and LeRobot's ``relaxed_decoding`` for pi0-FAST) instead of being invalid.
     """
     arr = _as_int_array(ids, ndim=2)
     if arr is None:
       b = _batch_size(ids)
-      _prior_ego(self.config, ego_state, b)
       return np.zeros((b, HORIZON, POSE_DIM), np.float32), np.zeros(b, bool)
     b, width = arr.shape
     if lengths is None:
@@ -524,14 +455,13 @@ class FastTokenizer:
     if not relaxed:
       valid &= tok_len.sum(axis=1) == n_sym
     out = np.zeros((b, HORIZON, POSE_DIM), np.float32)
-    ego = _prior_ego(self.config, ego_state, b)
     if np.any(valid):
       sym = self._token_sym[safe[valid]]  # [b_valid, L, width]
       keep = np.arange(sym.shape[-1])[None, None, :] < tok_len[valid][..., None]
       # Each row's symbols in sequence order, cut or zero-padded (coefficient 0) to T * D.
       rows = [row[k][:n_sym] for row, k in zip(sym, keep)]
       ints = np.stack([np.concatenate([r, np.full(n_sym - len(r), -self.min_int, r.dtype)]) for r in rows])
-      out[valid] = self.dequantize(ints, None if ego is None else ego[valid])
+      out[valid] = self.dequantize(ints)
     finite = np.all(np.isfinite(out), axis=(1, 2))
     out[~finite] = 0.0
     return out, valid & finite
@@ -545,8 +475,6 @@ class FastTokenizer:
       del config["bpe"]
     if not config["dim_scale"]:
       del config["dim_scale"]
-    if config["prior"] == "none":
-      del config["prior"]
     return {
         "format_version": _FORMAT_VERSION,
         "config": config,
@@ -601,7 +529,7 @@ def load(directory: str | os.PathLike) -> FastTokenizer:
   return tok
 
 
-def fit(trajectories: Any, config: FastConfig, ego_state: Any = None) -> FastTokenizer:
+def fit(trajectories: Any, config: FastConfig) -> FastTokenizer:
   """Fits normalization, the integer range and the BPE model on training trajectories.
 
   Deterministic: the same trajectories and config give the same tokenizer (the same fingerprint).
@@ -609,8 +537,6 @@ def fit(trajectories: Any, config: FastConfig, ego_state: Any = None) -> FastTok
   Args:
     trajectories: float [N, 8, 3] training trajectories (ego frame at t).
     config: the tokenizer's knobs.
-    ego_state: float [N, 5] the ego state of each trajectory; required with a prior (``config.prior``),
-      whose offsets are then what is fitted, ignored without.
 
   Returns:
     The fitted ``FastTokenizer``.
@@ -622,9 +548,6 @@ def fit(trajectories: Any, config: FastConfig, ego_state: Any = None) -> FastTok
   traj = _check_trajectories(trajectories)
   if traj.shape[0] < 2:
     raise ValueError(f"trajectories: need at least 2 to fit quantiles, got {traj.shape[0]}")
-  prior = _prior_plans(config, ego_state, traj.shape[0])
-  if prior is not None:
-    traj = traj - prior  # everything below is fitted on the offsets from the prior
   rep = to_representation(traj, config.representation).reshape(-1, config.dims)
   q_low = np.quantile(rep, config.quantile_low, axis=0)
   q_high = np.quantile(rep, config.quantile_high, axis=0)
@@ -718,20 +641,19 @@ def naive_binning_error(train: Any, test: Any, bins: int = 256) -> tuple[float, 
   return float(err.mean()), float(err.max())
 
 
-def round_trip_errors(tokenizer: FastTokenizer, trajectories: Any, ego_state: Any = None) -> dict[str, Any]:
-  """Encodes and decodes ``trajectories`` [B, 8, 3] (with their ``ego_state`` [B, 5] for a tokenizer with
-  a prior); token counts and errors of the round trip.
+def round_trip_errors(tokenizer: FastTokenizer, trajectories: Any) -> dict[str, Any]:
+  """Encodes and decodes ``trajectories`` [B, 8, 3]; token counts and errors of the round trip.
 
   Returns:
     A dict: tokens_mean, tokens_max, ade_m (mean over poses and trajectories of the xy error), max_error_m,
     fde_m (mean final-pose error), heading_mae_rad, heading_max_rad, clipped_share, invalid_share.
   """
   traj = _check_trajectories(trajectories)
-  ids, lengths = tokenizer.encode_batch(traj, ego_state=ego_state)
-  rec, valid = tokenizer.decode_batch(ids, lengths, ego_state=ego_state)
+  ids, lengths = tokenizer.encode_batch(traj)
+  rec, valid = tokenizer.decode_batch(ids, lengths)
   err = np.linalg.norm(rec[..., :2].astype(np.float64) - traj[..., :2], axis=-1)  # [B, 8]
   dh = np.abs(np.arctan2(np.sin(rec[..., 2] - traj[..., 2]), np.cos(rec[..., 2] - traj[..., 2])))
-  _, clipped = tokenizer.quantize(traj, ego_state)
+  _, clipped = tokenizer.quantize(traj)
   return {
       "tokens_mean": float(lengths.mean()),
       "tokens_max": int(lengths.max()),

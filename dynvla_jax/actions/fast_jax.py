@@ -56,7 +56,6 @@ class FastDecodeTables:
   dims: int = struct.field(pytree_node=False)  # D: channels per pose
   num_symbols: int = struct.field(pytree_node=False)  # 8 * D: symbols (integers) per trajectory
   representation: str = struct.field(pytree_node=False)  # one of SUPPORTED_REPRESENTATIONS
-  prior: str = struct.field(pytree_node=False, default="none")  # fast.FastConfig.prior
 
   @property
   def num_tokens(self) -> int:
@@ -95,12 +94,11 @@ def tables(tokenizer: fast.FastTokenizer) -> FastDecodeTables:
       dims=int(tokenizer.config.dims),
       num_symbols=int(tokenizer.config.num_symbols),
       representation=rep,
-      prior=tokenizer.config.prior,
   )
 
 
-def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: bool = False,
-           ego_state: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: bool = False
+           ) -> tuple[jax.Array, jax.Array]:
   """FAST ids -> trajectories, as ``fast.FastTokenizer.decode_batch(ids, lengths, relaxed)``; jit / vmap safe.
 
   Args:
@@ -110,8 +108,6 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: boo
       saturate (so they stay out of range, as in numpy), traced int64 ones (jax x64 mode) must fit.
     lengths: integer [B] ids used per row; clipped to [0, L].
     relaxed: (static) truncate / zero-pad a row's symbols to ``num_symbols`` instead of rejecting it.
-    ego_state: float [B, 5] ego states, required when the tokenizer has a prior (``t.prior``): the ids
-      then encode the offset from ``fast.kinematic_prior``, which is added back. Ignored without.
 
   Returns:
     (trajectory float32 [B, 8, 3] poses (x, y, heading) in the ego frame, valid bool [B]). An invalid
@@ -126,10 +122,6 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: boo
   if ids.ndim != 2 or ids.shape[1] < 1 or lengths.shape != ids.shape[:1]:
     raise ValueError(f"fast_jax.decode: expected ids [B, L >= 1] and lengths [B], got {ids.shape} and "
                      f"{lengths.shape}")
-  if t.prior != "none" and (ego_state is None or ego_state.shape != (ids.shape[0], fast.EGO_STATE_DIM)):
-    raise ValueError(f"fast_jax.decode: the tokenizer's prior {t.prior!r} needs ego states "
-                     f"[{ids.shape[0]}, {fast.EGO_STATE_DIM}], got "
-                     f"{None if ego_state is None else list(ego_state.shape)}")
   width = ids.shape[1]
   n_sym = t.num_symbols
   lens, used, in_range, safe, tok_len = _used_tokens(t, ids, lengths)
@@ -159,8 +151,6 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: boo
   rep = norm * t.halfrange + t.centre
   if t.representation == "delta":
     rep = jnp.cumsum(rep, axis=1)
-  if t.prior != "none":
-    rep = rep + fast.kinematic_prior(jnp.asarray(ego_state, jnp.float32), t.prior, xp=jnp)
   finite = jnp.all(jnp.isfinite(rep), axis=(1, 2))
   valid = valid & finite
   traj = jnp.where(valid[:, None, None], rep, 0.0).astype(jnp.float32)

@@ -97,13 +97,3 @@ def trajectories(num: int, seed: int = 0) -> np.ndarray:
     if (k + 1) % _EVERY == 0:
       out[:, (k + 1) // _EVERY - 1] = np.stack([x, y, th], axis=-1)
   return out.astype(np.float32)
-
-
-def ego_states(traj: np.ndarray) -> np.ndarray:
-  """float32 [N, 5] ego states (vx, vy, ax, ay, yaw_rate) consistent with trajectories [N, 8, 3]: the
-  speed and yaw rate of their first 0.5 s, no lateral speed, no acceleration (what a FAST tokenizer with
-  a kinematic prior, ``FastConfig.prior``, needs beside synthetic trajectories)."""
-  traj = np.asarray(traj, np.float64)
-  speed = np.linalg.norm(traj[:, 0, :2], axis=-1) / (_DT * _EVERY)
-  zeros = np.zeros_like(speed)
-  return np.stack([speed, zeros, zeros, zeros, traj[:, 0, 2] / (_DT * _EVERY)], axis=-1).astype(np.float32)

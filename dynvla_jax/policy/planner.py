@@ -93,17 +93,13 @@ def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: 
   """Format check + FAST decode of generated sequences (traceable, any leading dims).
 
   Invalid rows get ``fallback_plan(ego_state, fallback)``; ``ego_state`` [B, 5] (leading dim of the
-  batch) is needed for "brake" and for a FAST tokenizer with a kinematic prior (``tables.prior``).
-  ``relaxed``: see the module docstring.
+  batch) is needed for "brake". ``relaxed``: see the module docstring.
   """
   lead = gen.tokens.shape[:-1]
   parsed = vocab.parse(gen.tokens)
   flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
   ids, lengths = flat(parsed["actions"]), flat(parsed["num_actions"])
-  row_ego = None  # the ego state of every flattened row (rows of one context are contiguous)
-  if ego_state is not None:
-    row_ego = jnp.repeat(jnp.asarray(ego_state), ids.shape[0] // ego_state.shape[0], axis=0)
-  traj, ok = fast_jax.decode(tables, ids, lengths, relaxed, row_ego)
+  traj, ok = fast_jax.decode(tables, ids, lengths, relaxed)
   exact = (fast_jax.symbol_counts(tables, ids, lengths) == tables.num_symbols).reshape(lead)
   traj, ok = traj.reshape(lead + traj.shape[1:]), ok.reshape(lead)
   valid = parsed["valid_format"] & ok

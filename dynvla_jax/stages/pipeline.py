@@ -40,6 +40,7 @@ import sys
 import time
 from typing import Any, Callable, Mapping, Sequence
 
+import numpy as np
 
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.world import config as wconfig
@@ -176,7 +177,7 @@ def fit_fast(ctx: Context) -> dict[str, Any]:
     if tok is not None:
       shutil.rmtree(own)
     samples = sft.load_samples(sft.world_dataset(cfg), "train", cfg.data.num_train or w.num_train)
-    tok = sft.fit_or_load_fast(cfg, ctx.workdir, samples)
+    tok = sft.fit_or_load_fast(cfg, ctx.workdir, np.asarray(samples.trajectory, np.float64))
   return {"fingerprint": tok.fingerprint, "config": config_lib.to_dict(cfg.fast)}
 
 

@@ -284,7 +284,7 @@ def rollout(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fast_jax.F
   gen = decoding.generate_group(model, params, vocab, batch.images, batch.text, batch.ego_state, keys,
                                 grpo.decode_config())  # [B, G, L]
   gen = sharding.constrain_batch(gen, mesh)
-  plan = planner_lib.decode_plan(vocab, tables, gen, batch.ego_state)
+  plan = planner_lib.decode_plan(vocab, tables, gen)
   reward, r_traj, r_fmt, finite = score_rewards(plan.trajectory, plan.valid, plan.valid_format, batch, grpo)
   adv, same = group_advantages(reward, grpo.adv_eps)
   b, length = gen.tokens.shape[0], gen.tokens.shape[-1]

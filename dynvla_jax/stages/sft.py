@@ -393,8 +393,7 @@ def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None,
     tmp = path + ".tmp.npz"
     np.savez(tmp, **arrays)
     os.replace(tmp, path)  # atomic: an interrupted build leaves no half file under the final name
-  ids, lengths = fast_tok.encode_batch(arrays["trajectory"].astype(np.float64),
-                                       ego_state=arrays["ego_state"].astype(np.float64))
+  ids, lengths = fast_tok.encode_batch(arrays["trajectory"].astype(np.float64))
   return SFTData(**arrays, actions=ids, num_actions=lengths)
 
 
@@ -412,17 +411,16 @@ def load_samples(ds: dataset.DrivingDataset, split: str, size: int, chunk: int =
   return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
 
 
-def fit_or_load_fast(cfg: SFTConfig, workdir: str, train: Any = None) -> fast.FastTokenizer:
-  """FAST from ``data.fast_dir``, else from WORKDIR/fast, else fitted on the ``train`` samples (their
-  trajectories, and their ego states for a kinematic prior)."""
+def fit_or_load_fast(cfg: SFTConfig, workdir: str, train_traj: np.ndarray | None) -> fast.FastTokenizer:
+  """FAST from ``data.fast_dir``, else from WORKDIR/fast, else fitted on the train trajectories."""
   if cfg.data.fast_dir:
     return fast.load(cfg.data.fast_dir)
   own = os.path.join(workdir, "fast")
   if os.path.exists(os.path.join(own, fast.META_FILE)):
     return fast.load(own)
-  if train is None:
-    raise ValueError(f"{workdir}: no FAST tokenizer in {own} and no train samples to fit one")
-  tok = fast.fit(np.asarray(train.trajectory, np.float64), cfg.fast, np.asarray(train.ego_state, np.float64))
+  if train_traj is None:
+    raise ValueError(f"{workdir}: no FAST tokenizer in {own} and no train trajectories to fit one")
+  tok = fast.fit(train_traj, cfg.fast)
   tok.save(own)
   return tok
 
@@ -681,7 +679,8 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
   n_test = config.data.num_test or w.num_test
   own_fast = not config.data.fast_dir and not os.path.exists(os.path.join(workdir, "fast", fast.META_FILE))
   train_samples = load_samples(ds, "train", n_train) if own_fast else None
-  fast_tok = fit_or_load_fast(config, workdir, train_samples)
+  fast_tok = fit_or_load_fast(config, workdir, None if train_samples is None
+                              else np.asarray(train_samples.trajectory, np.float64))
   train = build_split(config, "train", n_train, tok, tok_params, tok_ident, fast_tok, cache, train_samples, ds)
   test_samples = load_samples(ds, "test", n_test) if with_test else None
   test = build_split(config, "test", n_test, tok, tok_params, tok_ident, fast_tok, cache,

@@ -254,22 +254,3 @@ def test_dim_scale_matches_numpy(data, decode_jit):
   ids, lengths = fine.encode_batch(data[1])
   _, valid = _assert_matches_numpy(fine, decode_jit, ids, lengths)
   assert valid.all()
-
-
-def test_prior_matches_numpy(data, decode_jit):
-  """A tokenizer with a kinematic prior (FastConfig.prior): the JAX decoder adds the same prior back."""
-  train, test = data
-
-  tok = fast.fit(train, fast.get_config("tiny", bpe=False, prior="ctrv"), synthetic.ego_states(train))
-  t = fast_jax.tables(tok)
-  assert t.prior == "ctrv"
-  ego = synthetic.ego_states(test)
-  ids, lengths = tok.encode_batch(test, ego_state=ego)
-  ids[:4, 0] = 10_000  # a few invalid rows: zeros in both
-  ref, ref_valid = tok.decode_batch(ids, lengths, ego_state=ego)
-  got, got_valid = jax.jit(fast_jax.decode, static_argnums=3)(t, ids, lengths, False, ego.astype(np.float32))
-  np.testing.assert_array_equal(np.asarray(got_valid), ref_valid)
-  np.testing.assert_allclose(np.asarray(got), ref, atol=ATOL, rtol=0)
-  assert np.all(np.asarray(got)[:4] == 0) and ref_valid[4:].all()
-  with pytest.raises(ValueError, match="prior 'ctrv' needs ego states"):
-    fast_jax.decode(t, ids, lengths)

@@ -322,3 +322,23 @@ def test_a_rerun_with_the_same_result_keeps_the_record_of_the_run_that_made_it(t
   pipeline.run("tiny", wd, log=log)
   new = pipeline.read_state(wd)["stages"]["a"]
   assert new["result"] == {"pdms": 0.6} and "rerun" not in new  # a new result: the rerun is its record
+
+
+def test_the_shared_fast_tokenizer_is_refitted_when_its_settings_change(tmp_path, monkeypatch):
+  """WORKDIR/fast is loaded while it holds the configured FAST settings and refitted when they differ
+  (a stale tokenizer would otherwise train every policy with the old action ids)."""
+  import types
+
+  from dynvla_jax.actions import fast, synthetic
+  from dynvla_jax.stages import sft
+  fits = []
+  monkeypatch.setattr(sft, "world_dataset", lambda cfg: None)
+  monkeypatch.setattr(sft, "load_samples", lambda ds, split, n: fits.append(n) or types.SimpleNamespace(
+      trajectory=synthetic.trajectories(256, seed=0)))
+  ctx = pipeline.Context("tiny", str(tmp_path), {})
+  first = pipeline.fit_fast(ctx)
+  assert len(fits) == 1 and pipeline.fit_fast(ctx) == first and len(fits) == 1  # loaded, not refitted
+  finer = pipeline.Context("tiny", str(tmp_path), pipeline.parse_overrides(["sft.fast.scale=20"]))
+  second = pipeline.fit_fast(finer)
+  assert len(fits) == 2 and second["fingerprint"] != first["fingerprint"]
+  assert fast.load(os.path.join(str(tmp_path), "fast")).config.scale == 20.0

@@ -211,28 +211,3 @@ def test_symbol_position_decoding_matches_teacher_forcing(setup):
     model.apply({"params": params}, tok, jnp.asarray(0), cache, method=policy_lib.Policy.step)
   with pytest.raises(ValueError, match="FAST tables"):
     policy_lib.init(dataclasses.replace(base, symbol_position=True), jax.random.key(0))
-
-
-def test_decode_plan_adds_each_rows_prior():
-  """With a FAST prior the plan of every row, a GRPO group's [B, G] rows included, is decoded against
-  its own context's ego state."""
-  train = synthetic.trajectories(512, seed=0)
-  tok = fast.fit(train, fast.get_config("tiny", bpe=False, prior="ctrv"), synthetic.ego_states(train))
-  pv = vocab_lib.Vocab.create(dt.TokenizerConfig(), tok, len(text.WORDS), horizon=1)
-  traj = synthetic.trajectories(B, seed=3)
-  ego = synthetic.ego_states(traj)
-  ids, lengths = tok.encode_batch(traj, ego_state=ego)
-  slot = np.arange(pv.num_dyn_tokens) % pv.tokens_per_step
-  dyn = np.broadcast_to(np.asarray(pv.dyn_low)[slot], (B, pv.num_dyn_tokens))
-  y, _ = pv.targets(dyn, ids, lengths)
-  g = 3
-  gen = decoding.Generation(tokens=jnp.asarray(np.repeat(y[:, None], g, axis=1)), logps=jnp.zeros((B, g) + y.shape[1:]),
-                            length=jnp.full((B, g), pv.max_len))
-  plan = jax.device_get(planner_lib.decode_plan(pv, fast_jax.tables(tok), gen, jnp.asarray(ego, jnp.float32)))
-  want, _ = tok.decode_batch(ids, lengths, ego_state=ego)
-  assert plan.valid.all() and plan.trajectory.shape == (B, g, 8, 3)
-  for k in range(g):
-    np.testing.assert_allclose(plan.trajectory[:, k], want, atol=1e-4)
-  np.testing.assert_allclose(want, traj, atol=1.0)  # and that is the trajectory encoded, to the rounding
-  with pytest.raises(ValueError, match="needs ego states"):
-    planner_lib.decode_plan(pv, fast_jax.tables(tok), gen)
