@@ -57,7 +57,9 @@ def _band(n: int, size: int = 11, sigma: float = 1.5) -> np.ndarray:
 def gaussian_filter_matmul(x: jax.Array) -> jax.Array:
   """dm-pix's SSIM filter (11 taps, sigma 1.5, valid) on [..., H, W, C] as two banded matmuls."""
   gh, gw = jnp.asarray(_band(x.shape[-3])), jnp.asarray(_band(x.shape[-2]))
-  return jnp.einsum("ih,...hwc,jw->...ijc", gh, x, gw, precision=jax.lax.Precision.HIGHEST)
+  planes = jnp.moveaxis(x, -1, -3)  # [..., C, H, W]: both passes are plain (batched) matmuls
+  hi = jax.lax.Precision.HIGHEST
+  return jnp.moveaxis(jnp.matmul(jnp.matmul(gh, planes, precision=hi), gw.T, precision=hi), -3, -1)
 
 
 def ssim(pred: jax.Array, target: jax.Array) -> jax.Array:

@@ -80,3 +80,21 @@ def test_training_with_lpips_carries_frozen_weights(tmp_path):
   with pytest.raises(ValueError, match="init_batch"):
     jax.eval_shape(task.loss, params, extra, train.train_batch(0, 2, 0), jax.random.key(0))
   assert lpips.blocks_of(task.init_batch()["lpips"]) == BLOCKS
+
+
+def test_fast_ssim_filter_equals_dm_pix_default():
+  """``perceptual.ssim`` (the banded-matmul Gaussian filter) is dm-pix's SSIM with its own depthwise
+  filter: the same values and gradients, batched or not."""
+  import dm_pix
+  import jax.numpy as jnp
+
+  from dynvla_jax.models import perceptual
+  rng = np.random.default_rng(0)
+  a = jnp.asarray(rng.uniform(size=(3, 24, 40, 3)), jnp.float32)
+  b = jnp.clip(a + jnp.asarray(rng.normal(0, 0.1, a.shape), jnp.float32), 0, 1)
+  np.testing.assert_allclose(perceptual.ssim(a, b), dm_pix.ssim(a, b, max_val=1.0), atol=1e-6)
+  np.testing.assert_allclose(perceptual.ssim(a[0], b[0]), dm_pix.ssim(a[0], b[0], max_val=1.0), atol=1e-6)
+  g_fast = jax.grad(lambda x: perceptual.ssim_loss(x, b).sum())(a)
+  g_ref = jax.grad(lambda x: (1 - dm_pix.ssim(x, b, max_val=1.0)).sum())(a)
+  np.testing.assert_allclose(g_fast, g_ref, atol=1e-6)
+  assert float(perceptual.ssim(a, a).min()) > 0.9999  # identical images
