@@ -73,6 +73,10 @@ class GRPOConfig:
   temperature: float = 1.0  # rollout sampling temperature
   top_k: int = 0  # rollout top-k (0 = off)
   top_p: float = 1.0  # rollout nucleus (1 = off)
+  # Constrained rollouts: sample only the ids the format admits at each position (``Vocab.allowed_next``,
+  # the exact FAST symbol count included), so every rollout decodes and its reward is its PDMS. The
+  # log-probs (ratio, KL) stay those of the unmasked policy, as for the temperature.
+  constrained: bool = False
   adv_eps: float = 1e-4  # added to the group std
   log_ratio_clip: float = 20.0  # |log rho| and |d| are clipped to this before exp
 
@@ -89,7 +93,8 @@ class GRPOConfig:
         raise ValueError(f"GRPOConfig.{name}: expected {allowed}, got {getattr(self, name)!r}")
 
   def decode_config(self) -> decoding.DecodeConfig:
-    return decoding.DecodeConfig(temperature=self.temperature, top_k=self.top_k, top_p=self.top_p)
+    return decoding.DecodeConfig(temperature=self.temperature, top_k=self.top_k, top_p=self.top_p,
+                                 constrained=self.constrained)
 
 
 @dataclasses.dataclass(frozen=True)

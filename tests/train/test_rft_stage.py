@@ -127,6 +127,12 @@ def test_nan_plans_score_zero_and_are_counted(setup):
   assert bool(jnp.all(jnp.isfinite(r))) and int(jnp.sum(~finite)) == 1
 
 
+def test_rollout_decoding_follows_the_grpo_settings():
+  cfg = rft.get_config("small", **{"grpo.constrained": "true", "grpo.top_p": "0.9"})
+  assert cfg.grpo.decode_config() == decoding.DecodeConfig(temperature=1.5, top_p=0.9, constrained=True)
+  assert not rft.get_config("small").grpo.decode_config().constrained
+
+
 def test_stage_trains_evaluates_resumes_and_checks_its_input(tmp_path, sft_dir, ds):
   wd = str(tmp_path / "rft")
   cfg = rft.get_config("tiny", **RFT, **{"loop.steps": "2", "sft_dir": sft_dir})
