@@ -54,6 +54,15 @@ def training_stage_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
   return "\n".join(lines)
 
 
+def pair(a: float, b: float) -> tuple[str, str]:
+  """Two PDMS values with one decimal, or up to three where one decimal would print a tie that is none."""
+  for digits in (1, 2, 3):
+    sa, sb = f"{a:.{digits}f}", f"{b:.{digits}f}"
+    if sa != sb:
+      break
+  return sa, sb
+
+
 def order_findings(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
   """Sentences saying, with the measured numbers, whether each of the paper's orderings holds."""
   p = {m: 100 * r["overall"]["pdms"] for m, r in rows.items()}
@@ -62,7 +71,8 @@ def order_findings(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
   def cmp(better: str, worse: str, what: str) -> None:
     if better in p and worse in p:
       holds = p[better] > p[worse]
-      out.append(f"- {what}: {p[better]:.1f} vs {p[worse]:.1f} PDMS "
+      sb, sw = pair(p[better], p[worse])
+      out.append(f"- {what}: {sb} vs {sw} PDMS "
                  f"({'holds' if holds else 'does NOT hold in this run'}; the paper: it helps).")
 
   for better, worse, what in PAPER_ORDERINGS:
@@ -73,8 +83,9 @@ def order_findings(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
     if best == "rft_dynamics":
       out.append(f"- Dynamics CoT + RFT has the highest PDMS of the trained rows ({trained[best]:.1f}).")
     else:
-      out.append(f"- Dynamics CoT + RFT ({trained['rft_dynamics']:.1f}) is NOT the best trained row in this "
-                 f"run: {best} scores {trained[best]:.1f}.")
+      ours, theirs = pair(trained["rft_dynamics"], trained[best])
+      out.append(f"- Dynamics CoT + RFT ({ours}) is NOT the best trained row in this run: {best} scores "
+                 f"{theirs}.")
   return out
 
 

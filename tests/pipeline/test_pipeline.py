@@ -124,6 +124,11 @@ def test_findings_say_where_the_papers_order_fails():
   assert report.order_findings(rows)[-1] == "- Dynamics CoT + RFT has the highest PDMS of the trained rows (79.0)."
   rows["sft_dynamics"] = _row("sft_dynamics", 0.70)
   assert "does NOT hold in this run" in report.order_findings(rows)[0]
+  # A near tie prints the digits that tell the two apart (the df645a1 run: 78.196 against 78.199).
+  rows.update(rft_dynamics=_row("rft_dynamics", 0.78196), rft_none=_row("rft_none", 0.78199))
+  found = report.order_findings(rows)
+  assert "- Dynamics CoT helps after RFT: 78.196 vs 78.199 PDMS (does NOT hold in this run; the paper: it helps)." in found
+  assert found[-1] == "- Dynamics CoT + RFT (78.196) is NOT the best trained row in this run: rft_none scores 78.199."
 
 
 def test_report_from_stage_outputs(tmp_path):
