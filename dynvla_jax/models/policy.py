@@ -81,6 +81,11 @@ class PolicyConfig:
   # tells the count. The three tables below come from the vocabulary (``policy.vocab.Vocab``), as
   # ``vocab_size`` does.
   symbol_position: bool = False
+  # One patch-position table per frame, [F, N, D], instead of a frame embedding [F, D] plus one
+  # table [N, D] shared by the frames. The stage-1 encoder learns a table of this shape over
+  # [x_t patches, x_{t+1} patches], so a policy initialised from it (``SFTConfig.encoder_init``) needs it
+  # to take the encoder's positions over exactly.
+  frame_positions: bool = False
   fast_offset: int = 0  # global id of FAST id 0
   fast_symbols: tuple[int, ...] = ()  # symbols held by each FAST id
   num_symbols: int = 0  # symbols of one trajectory
@@ -204,8 +209,11 @@ class Policy(nn.Module):
     dt = jnp.dtype(c.dtype)
     init = nn.initializers.normal(0.02)
     self.patch_embed = nn.Dense(c.hidden, dtype=dt, name="patch_embed")
-    self.frame_embedding = self.param("frame_embedding", init, (c.num_frames, c.hidden))
-    self.patch_pos_embedding = self.param("patch_pos_embedding", init, (c.num_patches, c.hidden))
+    if c.frame_positions:
+      self.patch_pos_embedding = self.param("patch_pos_embedding", init, (c.num_frames, c.num_patches, c.hidden))
+    else:
+      self.frame_embedding = self.param("frame_embedding", init, (c.num_frames, c.hidden))
+      self.patch_pos_embedding = self.param("patch_pos_embedding", init, (c.num_patches, c.hidden))
     self.token_embed = nn.Embed(c.vocab_size, c.hidden, embedding_init=init, name="token_embed")
     self.text_pos_embedding = self.param("text_pos_embedding", init, (c.text_len, c.hidden))
     self.target_pos_embedding = self.param("target_pos_embedding", init, (c.max_len, c.hidden))
@@ -231,7 +239,10 @@ class Policy(nn.Module):
     x = images.astype(dt) / 127.5 - 1.0 if images.dtype == jnp.uint8 else images.astype(dt)
     patches = layers.patchify(x.reshape((b * f,) + x.shape[2:]), c.patch_size)  # [B F, N, P P 3]
     img = self.patch_embed(patches).reshape(b, f, c.num_patches, c.hidden)
-    img = img + self.frame_embedding.astype(dt)[None, :, None] + self.patch_pos_embedding.astype(dt)[None, None]
+    if c.frame_positions:
+      img = img + self.patch_pos_embedding.astype(dt)[None]
+    else:
+      img = img + self.frame_embedding.astype(dt)[None, :, None] + self.patch_pos_embedding.astype(dt)[None, None]
     ego = ego_state.astype(jnp.float32) / jnp.asarray(c.ego_scale, jnp.float32)
     ego = self.ego_fc2(nn.gelu(self.ego_fc1(ego.astype(dt)), approximate=True))[:, None]  # [B, 1, D]
     txt = self.token_embed(text).astype(dt) + self.text_pos_embedding.astype(dt)[None]

@@ -222,6 +222,8 @@ def run(study: str, preset: str, workdir: str, *, overrides: Sequence[str] = (),
   rows = []
   for r in selected:
     tok_summary = train_tokenizer(ctx, r, log) if r.cot == "dynamics" else None
+    if tok_summary is None and sft_dir(ctx, r)[1].encoder_init:
+      train_tokenizer(ctx, r, log)  # no CoT, but its vision starts from the tokenizer's encoder
     s = train_sft(ctx, r, log)
     rows.append({"name": r.name, "label": r.label, "cot": r.cot, "overall": s["overall"],
                  "per_family": s["per_family"], "validity": s["validity"],

@@ -128,9 +128,11 @@ def sft_config(ctx: Context, cot: str):
   from dynvla_jax.stages import sft
   base = {"cot": cot, "data.world_cache_dir": ctx.world_cache, "data.fast_dir": ctx.path("fast"),
           "data.cache_dir": ctx.path("cache", "sft")}
-  if cot == "dynamics":
+  over = ctx.over("sft", f"sft_{cot}")
+  # The tokenizer feeds the Dynamics CoT, and with ``encoder_init`` either run's initial vision.
+  if cot == "dynamics" or sft.get_config(ctx.preset, **{**base, **over}).encoder_init:
     base["data.tokenizer_dir"] = ctx.path("tokenizer")
-  return sft.get_config(ctx.preset, **{**base, **ctx.over("sft", f"sft_{cot}")})
+  return sft.get_config(ctx.preset, **{**base, **over})
 
 
 def rft_config(ctx: Context, cot: str):

@@ -30,6 +30,7 @@ import os
 import time
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -154,6 +155,12 @@ class SFTConfig:
   optim: config_lib.OptimConfig = config_lib.OptimConfig(peak_lr=1e-4, warmup_steps=100)
   loop: config_lib.LoopConfig = config_lib.LoopConfig(steps=4000, batch_size=32)
   eval: SFTEvalConfig = SFTEvalConfig()
+  # Start the policy's vision from the stage-1 encoder E_dyn (not in the paper, whose policy starts from
+  # a pretrained EMU3): its patch embedding, its per-frame patch positions and its transformer blocks
+  # become the policy's patch embedding, positions (``model.frame_positions``) and first blocks. E_dyn
+  # reads the same two-frame pairs, (O_t, O_{t+1}) there and (O_{t-1}, O_t) here, so the policy starts
+  # out seeing the motion between its frames. Needs ``data.tokenizer_dir``, for either CoT.
+  encoder_init: bool = False
 
   def __post_init__(self):
     if self.cot not in COT_MODES:
@@ -286,6 +293,41 @@ def load_tokenizer(cfg: SFTConfig) -> tuple[dt.Tokenizer | None, Any, dict[str, 
   ident = {"tokenizer": os.path.abspath(path), "step": step,
            "tokenizer_config": config_lib.to_dict(tok.config)}
   return tok, params, ident
+
+
+def encoder_weights(tok_cfg: dt.TokenizerConfig, tok_params: Any, model: policy_lib.PolicyConfig,
+                    where: str = "tokenizer") -> dict[str, Any]:
+  """The stage-1 encoder's weights as policy parameters (``SFTConfig.encoder_init``).
+
+  Returns the subtree {patch_embed, patch_pos_embedding [F, N, D], block0 .. block{enc_layers - 1}} of
+  a ``model`` policy with ``frame_positions``. The encoder's position table covers [x_t patches,
+  x_{t+1} patches]: its halves become the positions of O_{t-1} and O_t. Raises ValueError naming every
+  field where the encoder and the policy differ.
+  """
+  want = {"frame_fusion": ("sequence", tok_cfg.frame_fusion), "hidden": (model.hidden, tok_cfg.hidden),
+          "patch_size": (model.patch_size, tok_cfg.patch_size), "num_heads": (model.num_heads, tok_cfg.num_heads),
+          "mlp_dim": (model.mlp_dim, tok_cfg.mlp_dim), "image_size": (tuple(model.image_size), tuple(tok_cfg.image_size))}
+  diff = {k: v for k, v in want.items() if v[0] != v[1]}
+  if model.num_frames != 2:
+    diff["num_frames"] = (2, model.num_frames)
+  if tok_cfg.enc_layers > model.depth:
+    diff["enc_layers"] = (f"<= depth {model.depth}", tok_cfg.enc_layers)
+  if not model.frame_positions:
+    diff["frame_positions"] = (True, False)
+  if diff:
+    raise ValueError(f"SFTConfig.encoder_init: the encoder of {where} does not fit the policy; "
+                     f"(policy expects, encoder has): {diff}")
+  pos = jnp.asarray(tok_params["enc_pos"]["pos_embedding"])
+  out = {"patch_embed": tok_params["enc_embed"],
+         "patch_pos_embedding": pos.reshape(model.num_frames, model.num_patches, model.hidden)}
+  out.update({f"block{i}": tok_params["encoder"][f"block{i}"] for i in range(tok_cfg.enc_layers)})
+  return jax.tree.map(jnp.asarray, out)
+
+
+def with_encoder(params: Any, encoder: dict[str, Any]) -> Any:
+  """``params`` with the subtrees of ``encoder`` (``encoder_weights``) in place of their own."""
+  chex.assert_trees_all_equal_shapes_and_dtypes({k: params[k] for k in encoder}, encoder)
+  return {**params, **encoder}
 
 
 def check_tokenizer_compatible(recorded: dict[str, Any], got: dict[str, Any]) -> None:
@@ -509,13 +551,15 @@ def segment_losses(logits: jax.Array, targets: jax.Array, segments: jax.Array,
 
 
 def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: policy_lib.PolicyConfig,
-              assets: dict[str, Any]) -> loop.Task:
+              assets: dict[str, Any], encoder: dict[str, Any] | None = None) -> loop.Task:
+  """The SFT task; ``encoder`` (``encoder_weights``) replaces those parameters at initialisation."""
   model = policy_lib.Policy(model_cfg)
   soft = (jnp.asarray(ordinal_targets(vocab, cfg.loss.act_smoothing)) if cfg.loss.act_smoothing > 0
           else None)
 
-  def init(rng):
-    return policy_lib.init(model_cfg, rng), {}
+  def init(rng, *enc):
+    params = policy_lib.init(model_cfg, rng)
+    return (with_encoder(params, enc[0]) if enc else params), {}
 
   noise = cfg.loss.cot_input_noise if cfg.k else 0.0
   windows = vocab.slot_windows()
@@ -532,7 +576,7 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
 
   terms = ("loss/dyn", "loss/act") if cfg.k else ("loss/act",)
   n = len(data)
-  return loop.Task(init=init, loss=loss_fn,
+  return loop.Task(init=init, init_batch=None if encoder is None else (lambda: encoder), loss=loss_fn,
                    batch=lambda s: make_batch(data, train_indices(n, s, cfg.loop.batch_size, cfg.loop.seed),
                                               vocab),
                    local_batch=lambda s, rows: make_batch(
@@ -687,6 +731,13 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
                      test_samples, ds) if with_test else None
   vocab = vocab_lib.Vocab.create(config.cot_layout(tok_ident), fast_tok, len(text.WORDS), config.k)
   model_cfg = dataclasses.replace(config.model, vocab_size=vocab.size, max_len=vocab.max_len)
+  encoder = None
+  if config.encoder_init:
+    if tok is None:
+      raise ValueError("SFTConfig.encoder_init: expected a stage-1 tokenizer to take the encoder from; "
+                       "pass --tokenizer TOKDIR (data.tokenizer_dir), got none")
+    model_cfg = dataclasses.replace(model_cfg, frame_positions=True)
+    encoder = encoder_weights(tok.config, tok_params, model_cfg, config.data.tokenizer_dir)
   if model_cfg.symbol_position:
     model_cfg = dataclasses.replace(model_cfg, fast_offset=vocab.action_offset, fast_symbols=vocab.action_symbols,
                                     num_symbols=vocab.num_symbols)
@@ -695,7 +746,7 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
             "fast_dir": fast_dir, "fast_fingerprint": fast_tok.fingerprint, "tokenizer": tok_ident,
             "cot": config.cot, "horizon": config.k, "stage_config": config_lib.to_dict(config)}
   return {"train": train, "test": test, "test_samples": test_samples, "vocab": vocab, "model": model_cfg,
-          "assets": assets, "fast": fast_tok, "tokenizer": tok_ident}
+          "assets": assets, "fast": fast_tok, "tokenizer": tok_ident, "encoder": encoder}
 
 
 def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
@@ -714,7 +765,7 @@ def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
     check_tokenizer_compatible(old_assets.get("tokenizer", {}), ident)
   ctx = prepare(config, workdir, ds=ds)
   t_data = time.perf_counter() - t_start
-  result = loop.train(make_task(config, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"]),
+  result = loop.train(make_task(config, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"], ctx["encoder"]),
                       config.optim, config.loop, workdir, mesh=mesh)
   t_train = time.perf_counter() - t_start - t_data
   planner, _ = load(workdir, **config.eval.planner_options())

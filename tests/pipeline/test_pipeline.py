@@ -94,6 +94,10 @@ def test_stage_overrides_reach_the_stage_configs(tmp_path):
   assert pipeline.rft_config(ctx, "none").data.sft_dir == os.path.join(str(tmp_path), "sft_none")
   assert pipeline.tokenizer_config(ctx).loop.steps == 3
   assert pipeline.ego_mlp_config(ctx).data.num_test == none.data.num_test  # scored on the same scenes
+  # Without a CoT the tokenizer is read only to initialise the vision from its encoder.
+  assert none.data.tokenizer_dir == ""
+  enc = pipeline.Context("tiny", str(tmp_path), pipeline.parse_overrides(["sft.encoder_init=true"]))
+  assert pipeline.sft_config(enc, "none").data.tokenizer_dir == dyn.data.tokenizer_dir
 
 
 def test_time_estimate_scales_with_the_measured_speed():

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from dynvla_jax.actions import fast
+from dynvla_jax.models import layers
+from dynvla_jax.models import policy as policy_lib
 from dynvla_jax.policy import vocab as vocab_lib
 from dynvla_jax.stages import sft
 from dynvla_jax.stages import tokenizer as tok_stage
@@ -197,3 +199,39 @@ def test_tokenizer_hand_off_errors(tmp_path, tok_dir):
     _cfg(2, horizon="9")
   with pytest.raises(ValueError, match="cot"):
     _cfg(2, cot="text")
+
+
+def test_encoder_init_starts_the_policy_from_the_stage1_encoder(tmp_path, tok_dir, ds):
+  # The policy sized as the tokenizer fixture's encoder (width 32, 2 heads, MLP 64, patch 8).
+  enc_model = {"model.hidden": "32", "model.mlp_dim": "64", "model.num_heads": "2"}
+  cfg = _cfg(2, cot="none", tokenizer_dir=tok_dir, encoder_init="true", **enc_model)
+  ctx = sft.prepare(cfg, str(tmp_path / "enc"), with_test=False, ds=ds)
+  assert ctx["model"].frame_positions
+  task = sft.make_task(cfg, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"], ctx["encoder"])
+  params, _ = task.init(jax.random.key(0), task.init_batch())
+  tok, tok_params = tok_stage.load(tok_dir)
+  # The image tokens the policy starts from are the encoder's: E_dyn(O_{t-1}, O_t)'s input sequence.
+  batch = task.batch(0)
+  model = policy_lib.Policy(ctx["model"])
+  prefix = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, method="embed_prefix")
+  frames = [layers.patchify(jnp.asarray(batch.images[:, f], jnp.float32) / 127.5 - 1.0, 8) for f in (0, 1)]
+  x = jnp.concatenate(frames, axis=1) @ tok_params["enc_embed"]["kernel"] + tok_params["enc_embed"]["bias"]
+  x = x + tok_params["enc_pos"]["pos_embedding"][None]
+  np.testing.assert_allclose(prefix[:, :x.shape[1]], x, rtol=1e-5, atol=1e-5)
+  for name, leaf in {"block0": params["block0"]["mlp"]["fc1"]["kernel"]}.items():
+    np.testing.assert_array_equal(leaf, tok_params["encoder"]["block0"]["mlp"]["fc1"]["kernel"], err_msg=name)
+  fresh = policy_lib.init(ctx["model"], jax.random.key(0))  # later blocks and the rest stay as initialised
+  np.testing.assert_array_equal(params["block1"]["attn"]["qkv"]["kernel"], fresh["block1"]["attn"]["qkv"]["kernel"])
+  np.testing.assert_array_equal(params["head"]["kernel"], fresh["head"]["kernel"])
+  # And the whole stage runs with it: train, checkpoint, evaluate.
+  s = sft.main(cfg, str(tmp_path / "run"), ds=ds)
+  assert np.isfinite(s["overall"]["pdms"])
+
+
+def test_encoder_init_errors(tmp_path, tok_dir, ds):
+  with pytest.raises(ValueError, match="encoder_init.*--tokenizer"):
+    sft.prepare(_cfg(2, cot="none", encoder_init="true"), str(tmp_path / "a"), with_test=False, ds=ds)
+  # The tiny policy is 64 wide with 2 heads and MLP 128; the fixture's encoder is 32 wide with MLP 64.
+  with pytest.raises(ValueError, match=r"does not fit the policy.*'hidden': \(64, 32\).*'mlp_dim': \(128, 64\)"):
+    sft.prepare(_cfg(2, cot="none", tokenizer_dir=tok_dir, encoder_init="true"), str(tmp_path / "b"),
+                with_test=False, ds=ds)
