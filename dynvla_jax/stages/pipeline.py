@@ -56,7 +56,7 @@ EXPECTED_SECONDS: dict[str, dict[str, float]] = {
              "ego_mlp": 10, "rft_none": 25, "rft_dynamics": 30, "evaluation": 25, "closed_loop": 75,
              "report": 5},
     "small": {"world": 40, "tokenizer": 470, "fast": 15, "tokens": 60, "sft_none": 340, "sft_dynamics": 400,
-              "ego_mlp": 60, "rft_none": 165, "rft_dynamics": 225, "evaluation": 60, "closed_loop": 240,
+              "ego_mlp": 60, "rft_none": 300, "rft_dynamics": 420, "evaluation": 60, "closed_loop": 240,
               "report": 10},
 }
 

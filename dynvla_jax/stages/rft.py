@@ -135,7 +135,7 @@ def _tiny() -> RFTConfig:
 
 
 def _small() -> RFTConfig:
-  """The CPU demo (<= 5 minutes per run on 2 cores): more, larger steps than the paper's 8B fine-tune."""
+  """The CPU demo (about 6-8 minutes per run on 2 cores): larger steps than the paper's 8B fine-tune."""
   # Rollouts sampled at temperature 1.5, not 1.0. The policy barely reads the hazards from the frames,
   # and at T = 1 its samples in a hazard scene all collide (the group's reward does not depend on how
   # far a sample drives, correlation 0.02 in emergency_brake), while everywhere else the faster
@@ -144,10 +144,14 @@ def _small() -> RFTConfig:
   # the contexts or T = 0.7 did not help: 75.6, 75.6, 73.5, 72.5). At T = 1.5 some samples brake, the
   # hazard groups teach caution and RFT helps: 78.1 / 76.9 (emergency_brake 36.6 against 25.0,
   # give_way 85.2 against 77.6). README, "What to expect".
+  # 400 steps, not 200 (1600 contexts, about 1.6 passes over the pool; 2026-12-20, the df645a1 SFT runs):
+  # with Dynamics CoT 79.6 / 79.3 / 79.9 for SFT seeds 0 / 1 / 2 against 78.2 / 76.5 / 79.3
+  # (emergency_brake 45.1 / 37.1 / 45.3 against 37.2 / 29.1 / 39.9); without CoT 77.6 against 78.2
+  # (seed 0). At 200 steps the reward was still rising while the cosine schedule had run out.
   return RFTConfig(world_preset="small", grpo=GRPOConfig(group=8, temperature=1.5),
                    data=RFTDataConfig(num_train=1024),
                    optim=config_lib.OptimConfig(peak_lr=2e-5, warmup_steps=20),
-                   loop=config_lib.LoopConfig(steps=200, batch_size=4, log_every=10, ckpt_every=100))
+                   loop=config_lib.LoopConfig(steps=400, batch_size=4, log_every=10, ckpt_every=100))
 
 
 def _base() -> RFTConfig:
