@@ -146,8 +146,9 @@ def _small() -> RFTConfig:
   # give_way 85.2 against 77.6). README, "What to expect".
   # 400 steps, not 200 (1600 contexts, about 1.6 passes over the pool; 2026-12-20, the df645a1 SFT runs):
   # with Dynamics CoT 79.6 / 79.3 / 79.9 for SFT seeds 0 / 1 / 2 against 78.2 / 76.5 / 79.3
-  # (emergency_brake 45.1 / 37.1 / 45.3 against 37.2 / 29.1 / 39.9); without CoT 77.6 against 78.2
-  # (seed 0). At 200 steps the reward was still rising while the cosine schedule had run out.
+  # (emergency_brake 45.1 / 37.1 / 45.3 against 37.2 / 29.1 / 39.9); without CoT 77.6 / 76.7 / 76.3
+  # against 78.2 / 77.0 / 76.2 (a wash). At 200 steps the reward was still rising while the cosine
+  # schedule had run out.
   return RFTConfig(world_preset="small", grpo=GRPOConfig(group=8, temperature=1.5),
                    data=RFTDataConfig(num_train=1024),
                    optim=config_lib.OptimConfig(peak_lr=2e-5, warmup_steps=20),
