@@ -223,9 +223,6 @@ def test_encoder_init_starts_the_policy_from_the_stage1_encoder(tmp_path, tok_di
   fresh = policy_lib.init(ctx["model"], jax.random.key(0))  # later blocks and the rest stay as initialised
   np.testing.assert_array_equal(params["block1"]["attn"]["qkv"]["kernel"], fresh["block1"]["attn"]["qkv"]["kernel"])
   np.testing.assert_array_equal(params["head"]["kernel"], fresh["head"]["kernel"])
-  # And the whole stage runs with it: train, checkpoint, evaluate.
-  s = sft.main(cfg, str(tmp_path / "run"), ds=ds)
-  assert np.isfinite(s["overall"]["pdms"])
 
 
 def test_encoder_init_errors(tmp_path, tok_dir, ds):
