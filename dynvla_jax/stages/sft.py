@@ -718,13 +718,13 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
   w = config.world_config()
   ds = ds or world_dataset(config)
   tok, tok_params, tok_ident = load_tokenizer(config)
-  encoder = None
+  model_cfg, encoder = config.model, None
   if config.encoder_init:  # checked before the data is built: a misfit fails at once
     if tok is None:
       raise ValueError("SFTConfig.encoder_init: expected a stage-1 tokenizer to take the encoder from; "
                        "pass --tokenizer TOKDIR (data.tokenizer_dir), got none")
-    encoder = encoder_weights(tok.config, tok_params, dataclasses.replace(config.model, frame_positions=True),
-                              config.data.tokenizer_dir)
+    model_cfg = dataclasses.replace(model_cfg, frame_positions=True)
+    encoder = encoder_weights(tok.config, tok_params, model_cfg, config.data.tokenizer_dir)
   cache = config.data.cache_dir or os.path.join(workdir, "data")
   n_train = config.data.num_train or w.num_train
   n_test = config.data.num_test or w.num_test
@@ -737,9 +737,7 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
   test = build_split(config, "test", n_test, tok, tok_params, tok_ident, fast_tok, cache,
                      test_samples, ds) if with_test else None
   vocab = vocab_lib.Vocab.create(config.cot_layout(tok_ident), fast_tok, len(text.WORDS), config.k)
-  model_cfg = dataclasses.replace(config.model, vocab_size=vocab.size, max_len=vocab.max_len)
-  if config.encoder_init:
-    model_cfg = dataclasses.replace(model_cfg, frame_positions=True)
+  model_cfg = dataclasses.replace(model_cfg, vocab_size=vocab.size, max_len=vocab.max_len)
   if model_cfg.symbol_position:
     model_cfg = dataclasses.replace(model_cfg, fast_offset=vocab.action_offset, fast_symbols=vocab.action_symbols,
                                     num_symbols=vocab.num_symbols)

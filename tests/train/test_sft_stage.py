@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from dynvla_jax.actions import fast
+from dynvla_jax.models import dynamics_tokenizer as dt
 from dynvla_jax.models import layers
 from dynvla_jax.models import policy as policy_lib
 from dynvla_jax.policy import vocab as vocab_lib
@@ -209,17 +210,17 @@ def test_encoder_init_starts_the_policy_from_the_stage1_encoder(tmp_path, tok_di
   assert ctx["model"].frame_positions
   task = sft.make_task(cfg, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"], ctx["encoder"])
   params, _ = task.init(jax.random.key(0), task.init_batch())
-  tok, tok_params = tok_stage.load(tok_dir)
+  _, tok_params = tok_stage.load(tok_dir)
   # The image tokens the policy starts from are the encoder's: E_dyn(O_{t-1}, O_t)'s input sequence.
   batch = task.batch(0)
   model = policy_lib.Policy(ctx["model"])
   prefix = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, method="embed_prefix")
-  frames = [layers.patchify(jnp.asarray(batch.images[:, f], jnp.float32) / 127.5 - 1.0, 8) for f in (0, 1)]
+  frames = [layers.patchify(dt.image_to_float(jnp.asarray(batch.images[:, f])), 8) for f in (0, 1)]
   x = jnp.concatenate(frames, axis=1) @ tok_params["enc_embed"]["kernel"] + tok_params["enc_embed"]["bias"]
   x = x + tok_params["enc_pos"]["pos_embedding"][None]
   np.testing.assert_allclose(prefix[:, :x.shape[1]], x, rtol=1e-5, atol=1e-5)
-  for name, leaf in {"block0": params["block0"]["mlp"]["fc1"]["kernel"]}.items():
-    np.testing.assert_array_equal(leaf, tok_params["encoder"]["block0"]["mlp"]["fc1"]["kernel"], err_msg=name)
+  np.testing.assert_array_equal(params["block0"]["mlp"]["fc1"]["kernel"],
+                                tok_params["encoder"]["block0"]["mlp"]["fc1"]["kernel"])
   fresh = policy_lib.init(ctx["model"], jax.random.key(0))  # later blocks and the rest stay as initialised
   np.testing.assert_array_equal(params["block1"]["attn"]["qkv"]["kernel"], fresh["block1"]["attn"]["qkv"]["kernel"])
   np.testing.assert_array_equal(params["head"]["kernel"], fresh["head"]["kernel"])
