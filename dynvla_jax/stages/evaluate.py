@@ -217,7 +217,7 @@ def families_figure(rows: Sequence[Mapping[str, Any]], path: str, title: str = "
   families = list(rows[0]["per_family"])
   x = np.arange(len(families))
   w = 0.8 / len(rows)
-  fig, ax = plt.subplots(figsize=(max(8, 1.3 * len(families)), 4.2))
+  fig, ax = plt.subplots(figsize=(max(8, 1.3 * len(families)), 4.6))
   for i, r in enumerate(rows):
     ax.bar(x + (i - (len(rows) - 1) / 2) * w, [100 * r["per_family"][f]["pdms"] for f in families], w,
            label=r["name"])
@@ -225,10 +225,11 @@ def families_figure(rows: Sequence[Mapping[str, Any]], path: str, title: str = "
   ax.set_ylabel("PDMS (%)")
   ax.set_ylim(0, 100)
   ax.grid(axis="y", alpha=0.3)
-  ax.legend(fontsize=7, ncol=2, loc="lower right")
+  # Below the axes, so that no bar hides behind it (every family's bars reach down to 0).
+  ax.legend(fontsize=7, ncol=min(4, len(rows)), loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False)
   ax.set_title(title or "PDMS per scenario family (test split)")
   fig.tight_layout()
-  fig.savefig(path, dpi=110)
+  fig.savefig(path, dpi=110, bbox_inches="tight")
   plt.close(fig)
 
 
@@ -296,12 +297,13 @@ def planning_figure(policy_dirs: Mapping[str, str], path: str, samples: Any, *, 
     colours = ("tab:red", "tab:blue", "tab:orange", "tab:purple")
     viz.plot_top_down(ax, one, view=40.0, extra_trajectories={
         f"{k} (ADE {ades[k][i]:.1f} m)": (v[i], colours[j % len(colours)]) for j, (k, v) in enumerate(plans.items())})
-    ax.legend(fontsize=5, loc="lower right")
+    # Beside the panel: inside it the legend covered the first metres of every plan.
+    ax.legend(fontsize=5, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     ax.set_title("plans vs. expert", fontsize=6)
   fig.suptitle("Planning with and without Dynamics CoT (test scenes): future decoded from the predicted "
                "dynamics tokens", fontsize=8)
   fig.tight_layout()
-  fig.savefig(path, dpi=110)
+  fig.savefig(path, dpi=110, bbox_inches="tight")
   plt.close(fig)
   return {"indices": idx.tolist(), "ade": {k: v.tolist() for k, v in ades.items()}}
 
