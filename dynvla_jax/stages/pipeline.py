@@ -338,6 +338,16 @@ def _fmt(seconds: float) -> str:
       f"{seconds // 60}:{seconds % 60:02d}"
 
 
+def _will_rerun(ctx: Context, stage: Stage, state: Mapping[str, Any]) -> bool:
+  """Whether a later ``stage`` will run once the current one has (for the time estimate): it is not
+  recorded as done, its config changed since (e.g. the SFT stages after a preset change, and the RFT
+  stages on them), or it has no config (it reruns after any earlier stage ran, and one runs now)."""
+  rec = state["stages"].get(stage.name, {})
+  if rec.get("status") != "done" or stage.config is None:
+    return True
+  return rec.get("fingerprint") != _fingerprint(ctx, stage, ())
+
+
 def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, float]) -> float | None:
   """Seconds left: the expected times of ``todo`` scaled by (actual / expected) of the stages run so far."""
   table = EXPECTED_SECONDS.get(preset)
@@ -404,8 +414,7 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
     if rec.get("status") == "done" and rec.get("fingerprint") == fp:
       log(f"{head}: done ({_fmt(rec.get('seconds', 0))}), skipped")
       continue
-    todo = [stage.name] + [s.name for s in selected[i + 1:]  # (finished ones are likely skipped)
-                           if state["stages"].get(s.name, {}).get("status") != "done"]
+    todo = [stage.name] + [s.name for s in selected[i + 1:] if _will_rerun(ctx, s, state)]
     left = estimate_remaining(preset, todo, ran_now)
     eta = f" | about {_fmt(left)} left" if left is not None else ""
     log(f"{head}: {stage.title} | elapsed {_fmt(time.perf_counter() - t_start)}{eta}")

@@ -109,6 +109,22 @@ def test_time_estimate_scales_with_the_measured_speed():
   assert pipeline.estimate_remaining("paper", ["sft_none"], {}) is None
 
 
+def test_the_estimate_counts_the_later_stages_that_will_run_again(tmp_path, monkeypatch):
+  calls = []
+  wd = str(tmp_path / "run")
+  monkeypatch.setattr(pipeline, "STAGES", _fake_stages(calls))
+  pipeline.run("tiny", wd, log=lambda _: None)
+  state = pipeline.read_state(wd)
+  ctx = pipeline.Context(preset="tiny", workdir=wd, overrides=pipeline.parse_overrides([]), mesh="")
+  _, b, c = _fake_stages(calls)
+  assert not pipeline._will_rerun(ctx, b, state)  # done with this config: skipped
+  assert pipeline._will_rerun(ctx, c, state)  # config-less: reruns after the stage running now
+  # Done, but with another config (a preset changed since): it runs again, so the estimate counts it.
+  assert pipeline._will_rerun(ctx, pipeline.Stage("b", "second", b.run, lambda _: {"b": 1}), state)
+  state["stages"]["b"]["status"] = "running"
+  assert pipeline._will_rerun(ctx, b, state)
+
+
 def _row(method, pdms, **extra):
   metrics = {"nc": 0.9, "dac": 0.95, "ttc": 0.85, "comfort": 1.0, "ep": 0.7, "pdms": pdms, "ade": 1.5,
              "collision_3s": 0.02}
