@@ -234,12 +234,13 @@ def _small() -> SFTConfig:
   # machine (Dynamics CoT, test split, seeds 0 / 1 / 2): PDMS 77.5 / 76.8 / 75.9 against 74.7 / 75.7 /
   # 75.9 without it (`emergency_brake` 25.6 / 26.8 / 18.5 against 15.9 / 19.9 / 17.9); RFT on the
   # seed-0 run: 79.0 against 77.2.
-  # Ego state divided by its train-split standard deviations (vy is always 0 in the world, so it keeps
-  # 0.5), not by the PolicyConfig defaults (10, 0.5, 2, 1, 0.3), which left the yaw rate, the input
-  # that tells a curve, at a standard deviation of 0.2. Measured (df645a1 tokenizer, seeds 0 / 1 / 2,
-  # Dynamics CoT): SFT 76.2 / 76.9 / 77.3 against 75.3 / 75.5 / 77.8, and after 400 RFT steps
-  # (DynVLA) 81.1 / 81.6 / 81.6 against 79.6 / 79.3 / 79.9 (paired +1.8 +- 0.4, ahead in 3 of 3).
-  return SFTConfig(model=_model("small", "S", ego_scale=SMALL_EGO_SCALE), fast=fast.get_config("small", scale=5.0, bpe=False),
+  # Ego state divided by its train-split standard deviations (SMALL_EGO_SCALE), not by the PolicyConfig
+  # defaults (10, 0.5, 2, 1, 0.3), which left the yaw rate, the input that tells a curve, at a standard
+  # deviation of 0.2. Measured (df645a1 tokenizer, seeds 0 / 1 / 2, Dynamics CoT): SFT 76.2 / 76.9 /
+  # 77.3 against 75.3 / 75.5 / 77.8, and after 400 RFT steps (DynVLA) 81.1 / 81.6 / 81.6 against 79.6 /
+  # 79.3 / 79.9 (paired +1.8 +- 0.4, ahead in 3 of 3).
+  return SFTConfig(model=_model("small", "S", ego_scale=SMALL_EGO_SCALE),
+                   fast=fast.get_config("small", scale=5.0, bpe=False),
                    data=SFTDataConfig(world_preset="small"), loss=SFTLossConfig(cot_input_noise=0.5),
                    optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
                    loop=config_lib.LoopConfig(steps=1500, batch_size=16, log_every=50, ckpt_every=500))
