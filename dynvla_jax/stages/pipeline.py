@@ -338,14 +338,17 @@ def _fmt(seconds: float) -> str:
       f"{seconds // 60}:{seconds % 60:02d}"
 
 
+def _is_current(rec: Mapping[str, Any], fingerprint: str) -> bool:
+  """Whether a stage's record says it finished with these inputs (so the runner skips it)."""
+  return rec.get("status") == "done" and rec.get("fingerprint") == fingerprint
+
+
 def _will_rerun(ctx: Context, stage: Stage, state: Mapping[str, Any]) -> bool:
-  """Whether a later ``stage`` will run once the current one has (for the time estimate): it is not
-  recorded as done, its config changed since (e.g. the SFT stages after a preset change, and the RFT
-  stages on them), or it has no config (it reruns after any earlier stage ran, and one runs now)."""
-  rec = state["stages"].get(stage.name, {})
-  if rec.get("status") != "done" or stage.config is None:
-    return True
-  return rec.get("fingerprint") != _fingerprint(ctx, stage, ())
+  """Whether a later ``stage`` will run once the current one has (for the time estimate): it has no
+  config (it reruns after any earlier stage ran, and one runs now), or it is not recorded as finished
+  with its current config (e.g. the SFT stages after a preset change, and the RFT stages on them)."""
+  return stage.config is None or not _is_current(state["stages"].get(stage.name, {}),
+                                                 _fingerprint(ctx, stage, ()))
 
 
 def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, float]) -> float | None:
@@ -411,7 +414,7 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
                for n in order[:order.index(stage.name)]]
     fp = _fingerprint(ctx, stage, earlier)
     head = f"[{preset} {i + 1}/{len(selected)}] {stage.name}"
-    if rec.get("status") == "done" and rec.get("fingerprint") == fp:
+    if _is_current(rec, fp):
       log(f"{head}: done ({_fmt(rec.get('seconds', 0))}), skipped")
       continue
     todo = [stage.name] + [s.name for s in selected[i + 1:] if _will_rerun(ctx, s, state)]
