@@ -18,9 +18,11 @@ the BOS position predicts y_0 and the output at y_i predicts y_{i+1}.
 Because no prefix position ever attends to a target, the prefix keys / values do not depend on what
 is generated: ``prefill`` computes them once (and a GRPO group shares them), then ``step`` appends one
 token at a time into a fixed-size cache [B H, P + L, K] (``lax.dynamic_update_slice`` at a traced
-index, so the whole decode loop is one compiled ``while_loop``).
+index, so the whole decode loop is one compiled ``while_loop``). Teacher forcing (``__call__``) splits the
+sequence the same way: the prefix runs once per context and the targets attend to its keys, so the G
+rows of a GRPO group share one prefix pass.
 
-Letters: B batch, F frames, N patches per frame, P prefix length, L target length, S query length,
+Letters: B batch (contexts), R target rows (B G), F frames, N patches per frame, P prefix length, L target length, S query length,
 T key length (cache), D width, H heads, K head width, V vocabulary.
 """
 
@@ -144,10 +146,13 @@ class CachedAttention(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, mask: jax.Array, cache: tuple[jax.Array, jax.Array] | None = None,
-               index: jax.Array | None = None) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+               index: jax.Array | None = None, query_from: int = 0
+               ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
     """x [B, S, D], mask bool broadcastable to [B, S, T] -> (out [B, S, D], (keys, values) [B H, T, K]).
 
-    Without ``cache`` the keys are this call's own (T = S). With it, this call's keys / values are
+    Without ``cache`` the keys are this call's own (T = S); ``query_from`` (a Python int, no cache)
+    keeps only the queries from that position on (out [B, S - query_from, D], mask rows likewise),
+    while every position still gives its key and value. With ``cache``, this call's keys / values are
     written into the cache at ``index`` (an int scalar, traced) and the queries attend to the cache.
     The cache is laid out [B H, T, K], batch and heads merged into the one batch dimension of both
     attention matmuls: with [B, T, H, K] XLA transposes the whole cache every decode step (measured:
@@ -161,6 +166,10 @@ class CachedAttention(nn.Module):
     qkv = nn.DenseGeneral((3, self.num_heads, k_dim), dtype=self.dtype,
                           kernel_init=nn.initializers.xavier_uniform(), name="qkv")(x)  # [B, S, 3, H, K]
     q, k, v = (jnp.swapaxes(qkv[:, :, j], 1, 2) for j in range(3))  # [B, H, S, K]
+    if query_from:
+      if cache is not None:
+        raise ValueError("CachedAttention: query_from is for the no-cache path; got a cache")
+      q, mask = q[:, :, query_from:], mask[..., query_from:, :]
     merge = lambda x: x.reshape((b * self.num_heads,) + x.shape[2:])  # noqa: E731  [B, H, ...] -> [B H, ...]
     if cache is None:
       logits = jnp.einsum("bhsk,bhtk->bhst", q, k)
@@ -191,10 +200,11 @@ class CachedBlock(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, mask, cache=None, index=None):
+  def __call__(self, x, mask, cache=None, index=None, query_from=0):
+    """``CachedAttention``'s arguments; the output keeps the rows from ``query_from`` on."""
     y = nn.LayerNorm(dtype=self.dtype, name="ln1")(x)
-    y, kv = CachedAttention(self.num_heads, dtype=self.dtype, name="attn")(y, mask, cache, index)
-    x = x + y
+    y, kv = CachedAttention(self.num_heads, dtype=self.dtype, name="attn")(y, mask, cache, index, query_from)
+    x = x[:, query_from:] + y
     y = nn.LayerNorm(dtype=self.dtype, name="ln2")(x)
     return x + layers.MlpBlock(self.mlp_dim, dtype=self.dtype, name="mlp")(y), kv
 
@@ -225,7 +235,8 @@ class Policy(nn.Module):
       self.symbol_embedding = self.param("symbol_embedding", init, (c.num_symbols + 1, c.hidden))
     self.ego_fc1 = nn.Dense(c.hidden, dtype=dt, name="ego_fc1")
     self.ego_fc2 = nn.Dense(c.hidden, dtype=dt, name="ego_fc2")
-    block = nn.remat(CachedBlock) if c.remat else CachedBlock
+    # query_from is static under remat (argument 5, counting self as 0; so every call passes it)
+    block = nn.remat(CachedBlock, static_argnums=(5,)) if c.remat else CachedBlock
     self.blocks = [block(c.num_heads, c.mlp_dim, dtype=dt, name=f"block{i}") for i in range(c.depth)]
     self.ln_final = nn.LayerNorm(dtype=dt, name="ln_final")
     self.head = nn.Dense(c.vocab_size, dtype=dt, name="head")
@@ -274,24 +285,45 @@ class Policy(nn.Module):
   # Teacher forcing ---------------------------------------------------------------------------------
   def __call__(self, images: jax.Array, text: jax.Array, ego_state: jax.Array, targets: jax.Array,
                inputs: jax.Array | None = None) -> jax.Array:
-    """Logits [B, L, V] (float32) predicting ``targets`` [B, L] from the prefix and targets[:, :-1].
+    """Logits [R, L, V] (float32) predicting ``targets`` [R, L] from the prefix and targets[:, :-1].
 
-    ``inputs`` [B, L - 1], when given, is fed instead of targets[:, :-1] (e.g. a corrupted copy).
+    The context (``images``, ``text``, ``ego_state``) has B rows and ``targets`` R = B G rows, b-major:
+    target row r reads context r // G (G = 1 in SFT; a GRPO group in RFT). ``inputs`` [R, L - 1], when
+    given, is fed instead of targets[:, :-1] (e.g. a corrupted copy).
+
+    The prefix never attends to a target, so it runs as its own stream, once per context (what
+    ``prefill`` computes), and the target rows attend to their context's prefix keys and causally to
+    themselves through ``CachedAttention``'s cache path: the same prefix-LM as one masked sequence,
+    without repeating the prefix for every row of a group. The last layer's prefix stream keeps only
+    the BOS query, the one prefix output a logit reads.
     """
     c = self.config
-    length = targets.shape[1]
+    b, (r, length) = images.shape[0], targets.shape
+    if r % b:
+      raise ValueError(f"Policy: expected a multiple of the {b} contexts as target rows (G rows per "
+                       f"context, b-major), got {r}")
     if inputs is None:
       inputs = targets[:, :-1]
-    elif inputs.shape != (targets.shape[0], length - 1):
-      raise ValueError(f"Policy: expected inputs of shape {(targets.shape[0], length - 1)} (targets[:, :-1]), "
-                       f"got {inputs.shape}")
+    elif inputs.shape != (r, length - 1):
+      raise ValueError(f"Policy: expected inputs of shape {(r, length - 1)} (targets[:, :-1]), got {inputs.shape}")
+    g, p, h = r // b, c.prefix_len, c.num_heads
     symbols = self.symbol_counts(inputs) if c.symbol_position else None
-    x = jnp.concatenate([self.embed_prefix(images, text, ego_state),
-                         self.embed_targets(inputs, jnp.arange(length - 1), symbols)], axis=1)
-    mask = prefix_lm_mask(c.prefix_len, x.shape[1])[None]
-    for blk in self.blocks:
-      x, _ = blk(x, mask)
-    return self._logits(x[:, c.prefix_len - 1:])
+    xp = self.embed_prefix(images, text, ego_state)  # [B, P, D]
+    xt = self.embed_targets(inputs, jnp.arange(length - 1), symbols)  # [R, L - 1, D]
+    prefix_mask = jnp.ones((1, p, p), bool)
+    target_mask = prefix_lm_mask(p, p + length - 1)[None, p:]  # [1, L - 1, P + L - 1]
+
+    def group_cache(a: jax.Array) -> jax.Array:  # prefix keys [B H, P, K] -> every row's cache [R H, P + L - 1, K]
+      a = jnp.repeat(a.reshape((b, h) + a.shape[1:]), g, axis=0).reshape((r * h,) + a.shape[1:])
+      return jnp.pad(a, ((0, 0), (0, length - 1), (0, 0)))
+
+    for i, blk in enumerate(self.blocks):
+      last = i == len(self.blocks) - 1
+      xp_next, kv = blk(xp, prefix_mask, None, None, p - 1 if last else 0)
+      xt, _ = blk(xt, target_mask, tuple(group_cache(a) for a in kv), p, 0)
+      xp = xp_next
+    bos = jnp.repeat(xp[:, -1:], g, axis=0)  # [R, 1, D]: the BOS output predicts y_0
+    return self._logits(jnp.concatenate([bos, xt], axis=1))
 
   # Decoding ----------------------------------------------------------------------------------------
   def prefill(self, images: jax.Array, text: jax.Array, ego_state: jax.Array) -> tuple[jax.Array, Cache]:
@@ -302,7 +334,7 @@ class Policy(nn.Module):
     pad = ((0, 0), (0, c.max_len), (0, 0))  # [B H, T, K]: room for the targets along T
     cache = []
     for blk in self.blocks:
-      x, (k, v) = blk(x, mask)
+      x, (k, v) = blk(x, mask, None, None, 0)
       cache.append((jnp.pad(k, pad), jnp.pad(v, pad)))
     return self._logits(x[:, -1]), tuple(cache)
 
@@ -317,7 +349,7 @@ class Policy(nn.Module):
     mask = (jnp.arange(c.cache_len) <= index)[None, None]  # [1, 1, T]
     new_cache = []
     for blk, kv in zip(self.blocks, cache):
-      x, kv = blk(x, mask, kv, index)
+      x, kv = blk(x, mask, kv, index, 0)
       new_cache.append(kv)
     return self._logits(x[:, 0]), tuple(new_cache)
 

@@ -196,7 +196,10 @@ def generate_recompute(model: policy_lib.Policy, params: Any, vocab: vocab_lib.V
 
 def sequence_logps(model: policy_lib.Policy, params: Any, images: jax.Array, text: jax.Array,
                    ego_state: jax.Array, tokens: jax.Array) -> jax.Array:
-  """Teacher-forced log pi(y_i | ...) [B, L] of given sequences (what GRPO's ratio recomputes)."""
+  """Teacher-forced log pi(y_i | ...) [R, L] of given sequences (what GRPO's ratio recomputes).
+
+  ``tokens`` has R = B G rows for the B contexts, b-major (``Policy.__call__``: a group shares its prefix).
+  """
   logits = model.apply({"params": params}, images, text, ego_state, tokens)
   logp = jax.nn.log_softmax(logits, axis=-1)
   return jnp.take_along_axis(logp, tokens[..., None], axis=-1)[..., 0]

@@ -162,9 +162,26 @@ class Planner:
   def __call__(self, obs: Observation, key: jax.Array | None = None) -> np.ndarray:
     return self.plan(obs, key).trajectory
 
+  def redecode(self, tokens: Any, ego_state: Any) -> Plan:
+    """Plans of already generated ids [B, L] (e.g. another planner's ``Plan.tokens``) under this planner's
+    format check, FAST decoding and fallback, without running the model; log-probs are zeros."""
+    tokens = np.asarray(tokens)
+    if tokens.ndim != 2 or tokens.shape[1] != self.vocab.max_len or not np.issubdtype(tokens.dtype, np.integer):
+      raise ValueError(f"Planner.redecode: expected int ids [B, {self.vocab.max_len}], got {tokens.dtype} "
+                       f"{list(tokens.shape)}")
+    return jax.device_get(_decode_jit(self.vocab, self.fallback, self.relaxed_fast, self.tables,
+                                      jnp.asarray(tokens, jnp.int32), jnp.asarray(ego_state, jnp.float32)))
+
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def _plan_jit(config, vocab, decode, fallback, relaxed, params, tables, images, instruction, ego_state, key):
   model = policy_lib.Policy(config)
   gen = decoding.generate(model, params, vocab, images, text_ids(vocab, instruction), ego_state, key, decode)
+  return decode_plan(vocab, tables, gen, ego_state, fallback, relaxed)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _decode_jit(vocab, fallback, relaxed, tables, tokens, ego_state):
+  gen = decoding.Generation(tokens=tokens, logps=jnp.zeros(tokens.shape, jnp.float32),
+                            length=decoding.sequence_length(tokens))
   return decode_plan(vocab, tables, gen, ego_state, fallback, relaxed)

@@ -298,10 +298,8 @@ def rollout(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fast_jax.F
   reward, r_traj, r_fmt, finite = score_rewards(plan.trajectory, plan.valid, plan.valid_format, batch, grpo)
   adv, same = group_advantages(reward, grpo.adv_eps)
   b, length = gen.tokens.shape[0], gen.tokens.shape[-1]
-  rep = lambda x: jnp.repeat(x, g, axis=0)  # noqa: E731  context of every (b, g) row, b-major
-  tokens = gen.tokens.reshape(b * g, length)
-  ref_logp = decoding.sequence_logps(model, ref_params, rep(batch.images), rep(batch.text),
-                                     rep(batch.ego_state), tokens)
+  tokens = gen.tokens.reshape(b * g, length)  # (b, g) rows, b-major: each group's prefix runs once
+  ref_logp = decoding.sequence_logps(model, ref_params, batch.images, batch.text, batch.ego_state, tokens)
   mask = jnp.arange(length)[None] < gen.length.reshape(-1)[:, None]
   out = sharding.constrain_batch({"tokens": tokens, "old_logp": gen.logps.reshape(b * g, length),
                                   "ref_logp": ref_logp, "adv": adv.reshape(-1), "mask": mask}, mesh)
@@ -317,10 +315,8 @@ def make_loss(model: policy_lib.Policy, grpo: GRPOConfig):
   """The GRPO loss of a rollout as a function of params: (params, roll, batch) -> (loss, aux)."""
 
   def loss_fn(params, roll, batch: RFTBatch):
-    g = grpo.group
-    rep = lambda x: jnp.repeat(x, g, axis=0)  # noqa: E731
-    logits = model.apply({"params": params}, rep(batch.images), rep(batch.text), rep(batch.ego_state),
-                         roll["tokens"])
+    # The rows are (context, sample) pairs, b-major: the policy runs each context's prefix once for its group.
+    logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, roll["tokens"])
     logp_all = jax.nn.log_softmax(logits, axis=-1)
     onehot = jax.nn.one_hot(roll["tokens"], logits.shape[-1], dtype=logp_all.dtype)
     logp = jnp.sum(onehot * logp_all, axis=-1)

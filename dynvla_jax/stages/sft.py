@@ -631,7 +631,7 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
 
   With ``other`` the policy is also scored with the opposite ``constrained`` setting.
   """
-  traj, valid, vformat, exact, dyn = decode_all(planner, data, eval_cfg.batch_size)
+  traj, valid, vformat, exact, dyn, tokens = decode_all(planner, data, eval_cfg.batch_size)
   result = baselines.evaluate(traj, samples)
   cv = baselines.evaluate(np.asarray(baselines.constant_velocity(jnp.asarray(data.ego_state))), samples)
   out = {"overall": result["overall"], "per_family": result["per_family"], "count": result["count"],
@@ -640,14 +640,18 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
          "format_validity": float(vformat.mean()), "fast_exact": float((vformat & exact).mean()),
          "constant_velocity": cv["overall"]}
   if other:  # the same policy decoded with the opposite format constraint, and with the other FAST decoding
-    flips = {"constrained" if not planner.decode.constrained else "unconstrained": dataclasses.replace(
-                 planner, decode=dataclasses.replace(planner.decode, constrained=not planner.decode.constrained)),
-             "relaxed" if not planner.relaxed_fast else "strict": dataclasses.replace(
-                 planner, relaxed_fast=not planner.relaxed_fast)}
-    for name, flip in flips.items():
-      f_traj, f_valid, f_format, _, _ = decode_all(flip, data, eval_cfg.batch_size)
-      out[name] = {"validity": float(f_valid.mean()), "format_validity": float(f_format.mean()),
-                   "overall": baselines.evaluate(f_traj, samples)["overall"]}
+    flip = dataclasses.replace(planner, decode=dataclasses.replace(planner.decode,
+                                                                   constrained=not planner.decode.constrained))
+    f_traj, f_valid, f_format, _, _, _ = decode_all(flip, data, eval_cfg.batch_size)
+    out["constrained" if flip.decode.constrained else "unconstrained"] = {
+        "validity": float(f_valid.mean()), "format_validity": float(f_format.mean()),
+        "overall": baselines.evaluate(f_traj, samples)["overall"]}
+    # The FAST decoding reads the ids only: the same sequences, decoded the other way (no second generation).
+    flip = dataclasses.replace(planner, relaxed_fast=not planner.relaxed_fast)
+    p = flip.redecode(tokens, data.ego_state)
+    out["relaxed" if flip.relaxed_fast else "strict"] = {
+        "validity": float(p.valid.mean()), "format_validity": float(p.valid_format.mean()),
+        "overall": baselines.evaluate(p.trajectory, samples)["overall"]}
   k = planner.vocab.num_dyn_tokens
   if k:
     truth = data.dynamics[:, :k]
@@ -671,9 +675,9 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
 def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
   """Plans of every context of ``data``: (trajectory [N, 8, 3], valid [N], format valid [N], FAST symbol
-  count exact [N], dynamics)."""
+  count exact [N], dynamics, generated ids [N, L])."""
   n = len(data)
-  trajs, valid, vformat, exact, dyn = [], [], [], [], []
+  trajs, valid, vformat, exact, dyn, tokens = [], [], [], [], [], []
   for s in tqdm(range(0, n, batch_size), desc="evaluate", leave=False):
     idx = np.minimum(np.arange(s, s + batch_size), n - 1)  # pad the last batch: one compiled shape
     real = np.arange(s, s + batch_size) < n
@@ -685,7 +689,8 @@ def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int
     vformat.append(p.valid_format[real])
     exact.append(p.fast_exact[real])
     dyn.append(p.dynamics[real])
-  return tuple(np.concatenate(x) for x in (trajs, valid, vformat, exact, dyn))
+    tokens.append(p.tokens[real])
+  return tuple(np.concatenate(x) for x in (trajs, valid, vformat, exact, dyn, tokens))
 
 
 def measure_latency(planner: planner_lib.Planner, data: SFTData, samples: int) -> float | None:

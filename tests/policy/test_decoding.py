@@ -75,6 +75,33 @@ def test_teacher_forcing_with_explicit_inputs(setup):
     model.apply({"params": params}, *args, y)
 
 
+def _one_masked_sequence(model, images, text_ids, ego_state, targets):
+  """The definition of teacher forcing: prefix and targets as one sequence under the prefix-LM mask."""
+  c = model.config
+  x = jnp.concatenate([model.embed_prefix(images, text_ids, ego_state),
+                       model.embed_targets(targets[:, :-1], jnp.arange(targets.shape[1] - 1))], axis=1)
+  mask = policy_lib.prefix_lm_mask(c.prefix_len, x.shape[1])[None]
+  for blk in model.blocks:
+    x, _ = blk(x, mask)
+  return model._logits(x[:, c.prefix_len - 1:])
+
+
+def test_teacher_forcing_equals_one_masked_sequence_and_groups_share_their_prefix(setup):
+  """``Policy.__call__`` runs the prefix as its own stream (once per context, the last layer only at BOS);
+  its logits equal one masked sequence's, and G target rows per context equal G repeated contexts."""
+  vocab, cfg, params, obs, txt = setup
+  model = policy_lib.Policy(cfg)
+  g = 3
+  y = jnp.asarray(np.random.default_rng(2).integers(0, vocab.size, (B * g, vocab.max_len)), jnp.int32)
+  ctx = (jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state))
+  rep = [jnp.repeat(x, g, axis=0) for x in ctx]
+  ref = model.apply({"params": params}, *rep, y, method=_one_masked_sequence)
+  np.testing.assert_allclose(model.apply({"params": params}, *rep, y), ref, atol=1e-5)
+  np.testing.assert_allclose(model.apply({"params": params}, *ctx, y), ref, atol=1e-5)
+  with pytest.raises(ValueError, match="multiple of the 4 contexts"):
+    model.apply({"params": params}, *ctx, y[:B + 1])
+
+
 def test_logps_are_the_teacher_forced_log_probs(setup):
   vocab, cfg, params, obs, txt = setup
   gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, constrained=True), key=3)
@@ -133,6 +160,19 @@ def test_planner_checks_inputs_and_compiles_once(setup, fast_tok):
   with pytest.raises(ValueError, match="instruction: expected word ids"):
     p.plan(planner_lib.Observation(images=obs.images, instruction=obs.instruction + 100,
                                    ego_state=obs.ego_state))
+
+
+def test_redecode_equals_planning_and_checks_its_ids(setup, fast_tok):
+  """``Planner.redecode`` of a plan's own ids gives that plan back (what the evaluation's other FAST
+  decoding relies on instead of generating again)."""
+  vocab, cfg, params, obs, _ = setup
+  p = planner_lib.Planner(cfg, params, vocab, fast_jax.tables(fast_tok), fallback="brake")
+  out = p.plan(obs)
+  again = p.redecode(out.tokens, obs.ego_state)
+  for f in ("trajectory", "valid", "valid_format", "fast_exact", "dynamics", "length", "tokens"):
+    np.testing.assert_array_equal(getattr(again, f), getattr(out, f), err_msg=f)
+  with pytest.raises(ValueError, match="redecode: expected int ids"):
+    p.redecode(out.tokens[:, :3], obs.ego_state)
 
 
 def test_fallback_plans():
