@@ -72,6 +72,9 @@ class Stage:
   # A config-less stage's other inputs, e.g. files written outside the pipeline: a JSON-able digest of
   # them (empty when there are none), which joins its fingerprint, so it reruns when they change.
   inputs: Callable[["Context"], Any] | None = None
+  # Files (relative to the workdir) that a finished run of the stage leaves: while one is missing, e.g.
+  # after the stage's folder was moved aside to train it afresh, the stage is not finished.
+  outputs: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,22 +260,28 @@ def _ablation_digests(workdir: str) -> dict[str, str]:
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("world", "world preview", _world, lambda c: world_config(c)),
-    Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config),
-    Stage("fast", "FAST action tokenizer fit", fit_fast, lambda c: sft_config(c, "dynamics").fast),
+    Stage("world", "world preview", _world, lambda c: world_config(c), outputs=("world/summary.json",)),
+    Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config,
+          outputs=("tokenizer/summary.json",)),
+    Stage("fast", "FAST action tokenizer fit", fit_fast, lambda c: sft_config(c, "dynamics").fast,
+          outputs=("fast/fast_tokenizer.json",)),  # actions.fast.META_FILE
     Stage("tokens", "dynamics-token caching", _tokens,
           lambda c: [sft_config(c, "none").data, sft_config(c, "dynamics").data, tokenizer_config(c)]),
-    Stage("sft_none", "SFT w/o CoT (stage 2)", _sft("none"), lambda c: sft_config(c, "none")),
+    Stage("sft_none", "SFT w/o CoT (stage 2)", _sft("none"), lambda c: sft_config(c, "none"),
+          outputs=("sft_none/summary.json",)),
     Stage("sft_dynamics", "SFT with Dynamics CoT (stage 2)", _sft("dynamics"),
-          lambda c: [sft_config(c, "dynamics"), tokenizer_config(c)]),
-    Stage("ego_mlp", "ego-status MLP baseline", _ego_mlp, ego_mlp_config),
+          lambda c: [sft_config(c, "dynamics"), tokenizer_config(c)], outputs=("sft_dynamics/summary.json",)),
+    Stage("ego_mlp", "ego-status MLP baseline", _ego_mlp, ego_mlp_config, outputs=("ego_mlp/summary.json",)),
     Stage("rft_none", "GRPO on SFT w/o CoT (stage 3)", _rft("none"),
-          lambda c: [rft_config(c, "none"), sft_config(c, "none")]),
+          lambda c: [rft_config(c, "none"), sft_config(c, "none")], outputs=("rft_none/summary.json",)),
     Stage("rft_dynamics", "GRPO on SFT with Dynamics CoT (stage 3)", _rft("dynamics"),
-          lambda c: [rft_config(c, "dynamics"), sft_config(c, "dynamics"), tokenizer_config(c)]),
-    Stage("evaluation", "evaluation on the test split", _evaluation, None),
-    Stage("closed_loop", "closed-loop driving (Bench2Drive-style)", _closed_loop, None),
-    Stage("report", "report", _report, None, inputs=lambda c: _ablation_digests(c.workdir)),
+          lambda c: [rft_config(c, "dynamics"), sft_config(c, "dynamics"), tokenizer_config(c)],
+          outputs=("rft_dynamics/summary.json",)),
+    Stage("evaluation", "evaluation on the test split", _evaluation, None, outputs=("evaluation/summary.json",)),
+    Stage("closed_loop", "closed-loop driving (Bench2Drive-style)", _closed_loop, None,
+          outputs=("closed_loop/summary.json",)),
+    Stage("report", "report", _report, None, inputs=lambda c: _ablation_digests(c.workdir),
+          outputs=("report.md",)),
 )
 STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)
 
@@ -338,9 +347,11 @@ def _fmt(seconds: float) -> str:
       f"{seconds // 60}:{seconds % 60:02d}"
 
 
-def _is_current(rec: Mapping[str, Any], fingerprint: str) -> bool:
-  """Whether a stage's record says it finished with these inputs (so the runner skips it)."""
-  return rec.get("status") == "done" and rec.get("fingerprint") == fingerprint
+def _is_current(rec: Mapping[str, Any], fingerprint: str, ctx: Context, stage: Stage) -> bool:
+  """Whether a stage's record says it finished with these inputs and its outputs are still there (so
+  the runner skips it)."""
+  return (rec.get("status") == "done" and rec.get("fingerprint") == fingerprint
+          and all(os.path.exists(ctx.path(p)) for p in stage.outputs))
 
 
 def _will_rerun(ctx: Context, stage: Stage, state: Mapping[str, Any]) -> bool:
@@ -348,7 +359,7 @@ def _will_rerun(ctx: Context, stage: Stage, state: Mapping[str, Any]) -> bool:
   config (it reruns after any earlier stage ran, and one runs now), or it is not recorded as finished
   with its current config (e.g. the SFT stages after a preset change, and the RFT stages on them)."""
   return stage.config is None or not _is_current(state["stages"].get(stage.name, {}),
-                                                 _fingerprint(ctx, stage, ()))
+                                                 _fingerprint(ctx, stage, ()), ctx, stage)
 
 
 def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, float]) -> float | None:
@@ -414,7 +425,7 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
                for n in order[:order.index(stage.name)]]
     fp = _fingerprint(ctx, stage, earlier)
     head = f"[{preset} {i + 1}/{len(selected)}] {stage.name}"
-    if _is_current(rec, fp):
+    if _is_current(rec, fp, ctx, stage):
       log(f"{head}: done ({_fmt(rec.get('seconds', 0))}), skipped")
       continue
     todo = [stage.name] + [s.name for s in selected[i + 1:] if _will_rerun(ctx, s, state)]

@@ -46,6 +46,21 @@ def test_runner_skips_finished_resumes_failed_and_reruns_changed(tmp_path, monke
   pipeline.run("tiny", wd, log=lines.append)
   assert calls == []  # everything finished
 
+  # A finished stage whose output is gone (its folder moved aside to train it afresh) runs again.
+  calls.clear()
+  a, b, c = _fake_stages(calls)
+  b = pipeline.Stage("b", b.title, b.run, b.config, outputs=("b/out.txt",))
+  monkeypatch.setattr(pipeline, "STAGES", (a, b, c))
+  ticks = iter(range(10 ** 6))  # distinct finish times (the real ones have 1 s steps): c sees b finish again
+  monkeypatch.setattr(pipeline, "_now", lambda: f"2026-12-20T00:00:00+00:00#{next(ticks)}")
+  pipeline.run("tiny", wd, log=lines.append)
+  assert calls == ["b", "c"]
+  os.makedirs(os.path.join(wd, "b"))
+  open(os.path.join(wd, "b", "out.txt"), "w").close()
+  calls.clear()
+  pipeline.run("tiny", wd, log=lines.append)
+  assert calls == []
+
   calls.clear()
   monkeypatch.setattr(pipeline, "STAGES", _fake_stages(calls, knob={"a": 2}))
   pipeline.run("tiny", wd, log=lines.append)
