@@ -291,11 +291,12 @@ class Policy(nn.Module):
     target row r reads context r // G (G = 1 in SFT; a GRPO group in RFT). ``inputs`` [R, L - 1], when
     given, is fed instead of targets[:, :-1] (e.g. a corrupted copy).
 
-    The prefix never attends to a target, so it runs as its own stream, once per context (what
-    ``prefill`` computes), and the target rows attend to their context's prefix keys and causally to
-    themselves through ``CachedAttention``'s cache path: the same prefix-LM as one masked sequence,
-    without repeating the prefix for every row of a group. The last layer's prefix stream keeps only
-    the BOS query, the one prefix output a logit reads.
+    With G = 1 prefix and targets run as one sequence under the prefix-LM mask. With G > 1 the prefix,
+    which never attends to a target, runs as its own stream, once per context (what ``prefill``
+    computes), and the target rows attend to their context's prefix keys and causally to themselves
+    through ``CachedAttention``'s cache path: the same prefix-LM, without repeating the prefix for every
+    row of a group. Either way the last layer keeps only the queries from BOS on (the BOS output is the
+    one prefix output a logit reads).
     """
     c = self.config
     b, (r, length) = images.shape[0], targets.shape
@@ -310,6 +311,12 @@ class Policy(nn.Module):
     symbols = self.symbol_counts(inputs) if c.symbol_position else None
     xp = self.embed_prefix(images, text, ego_state)  # [B, P, D]
     xt = self.embed_targets(inputs, jnp.arange(length - 1), symbols)  # [R, L - 1, D]
+    if g == 1:  # one masked sequence per context (half the program of the two streams: compiles faster)
+      x = jnp.concatenate([xp, xt], axis=1)
+      mask = prefix_lm_mask(p, x.shape[1])[None]
+      for i, blk in enumerate(self.blocks):
+        x, _ = blk(x, mask, None, None, p - 1 if i == len(self.blocks) - 1 else 0)
+      return self._logits(x)
     prefix_mask = jnp.ones((1, p, p), bool)
     target_mask = prefix_lm_mask(p, p + length - 1)[None, p:]  # [1, L - 1, P + L - 1]
 

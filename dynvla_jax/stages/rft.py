@@ -135,7 +135,8 @@ def _tiny() -> RFTConfig:
 
 
 def _small() -> RFTConfig:
-  """The CPU demo (about 6-8 minutes per run on 2 cores): larger steps than the paper's 8B fine-tune."""
+  """The CPU demo (4:38 / 6:17 without / with Dynamics CoT on a slow 2-core machine, 8a33de9): larger steps than
+  the paper's 8B fine-tune."""
   # Rollouts sampled at temperature 1.5, not 1.0. The policy barely reads the hazards from the frames,
   # and at T = 1 its samples in a hazard scene all collide (the group's reward does not depend on how
   # far a sample drives, correlation 0.02 in emergency_brake), while everywhere else the faster
