@@ -42,6 +42,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from dynvla_jax.actions import fast
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.world import config as wconfig
 
@@ -172,7 +173,6 @@ def _tokenizer(ctx: Context) -> dict[str, Any]:
 
 def fit_fast(ctx: Context) -> dict[str, Any]:
   """The shared FAST tokenizer at WORKDIR/fast (fitted on the train split once, then loaded)."""
-  from dynvla_jax.actions import fast
   from dynvla_jax.stages import sft
   cfg = config_lib.override(sft_config(ctx, "dynamics"), {"data.fast_dir": ""})
   w = cfg.world_config()
@@ -264,7 +264,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config,
           outputs=("tokenizer/summary.json",)),
     Stage("fast", "FAST action tokenizer fit", fit_fast, lambda c: sft_config(c, "dynamics").fast,
-          outputs=("fast/fast_tokenizer.json",)),  # actions.fast.META_FILE
+          outputs=(f"fast/{fast.META_FILE}",)),
     Stage("tokens", "dynamics-token caching", _tokens,
           lambda c: [sft_config(c, "none").data, sft_config(c, "dynamics").data, tokenizer_config(c)]),
     Stage("sft_none", "SFT w/o CoT (stage 2)", _sft("none"), lambda c: sft_config(c, "none"),
@@ -357,7 +357,8 @@ def _is_current(rec: Mapping[str, Any], fingerprint: str, ctx: Context, stage: S
 def _will_rerun(ctx: Context, stage: Stage, state: Mapping[str, Any]) -> bool:
   """Whether a later ``stage`` will run once the current one has (for the time estimate): it has no
   config (it reruns after any earlier stage ran, and one runs now), or it is not recorded as finished
-  with its current config (e.g. the SFT stages after a preset change, and the RFT stages on them)."""
+  with its current config (e.g. the SFT stages after a preset change, and the RFT stages on them) or
+  its outputs are gone."""
   return stage.config is None or not _is_current(state["stages"].get(stage.name, {}),
                                                  _fingerprint(ctx, stage, ()), ctx, stage)
 

@@ -643,16 +643,14 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
   if other:  # the same policy decoded with the opposite format constraint, and with the other FAST decoding
     flip = dataclasses.replace(planner, decode=dataclasses.replace(planner.decode,
                                                                    constrained=not planner.decode.constrained))
+    scored = lambda traj, ok, fmt: {"validity": float(ok.mean()), "format_validity": float(fmt.mean()),  # noqa: E731
+                                    "overall": baselines.evaluate(traj, samples)["overall"]}
     f_traj, f_valid, f_format, _, _, _ = decode_all(flip, data, eval_cfg.batch_size)
-    out["constrained" if flip.decode.constrained else "unconstrained"] = {
-        "validity": float(f_valid.mean()), "format_validity": float(f_format.mean()),
-        "overall": baselines.evaluate(f_traj, samples)["overall"]}
+    out["constrained" if flip.decode.constrained else "unconstrained"] = scored(f_traj, f_valid, f_format)
     # The FAST decoding reads the ids only: the same sequences, decoded the other way (no second generation).
     flip = dataclasses.replace(planner, relaxed_fast=not planner.relaxed_fast)
     p = flip.redecode(tokens, data.ego_state)
-    out["relaxed" if flip.relaxed_fast else "strict"] = {
-        "validity": float(p.valid.mean()), "format_validity": float(p.valid_format.mean()),
-        "overall": baselines.evaluate(p.trajectory, samples)["overall"]}
+    out["relaxed" if flip.relaxed_fast else "strict"] = scored(p.trajectory, p.valid, p.valid_format)
   k = planner.vocab.num_dyn_tokens
   if k:
     truth = data.dynamics[:, :k]
