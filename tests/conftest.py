@@ -1,6 +1,8 @@
 """Shared fixtures. Tests run on CPU with fixed PRNG keys; world batches are generated once per session."""
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite's programs run a few tiny steps each, so its time is mostly XLA compilation; LLVM's
@@ -10,6 +12,24 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
+# The session's caches, shared by the pytest-xdist workers and the 8-device child processes (they inherit
+# the environment) through one directory: the session's own, removed at the end, unless DYNVLA_TEST_CACHE
+# names one to keep between runs (both caches are keyed by what they hold, so a kept one stays valid).
+# - jax_cache/: JAX's persistent compilation cache. Many programs (the world generator, the PDM scorer, a
+#   stage's train step when a test resumes its run) would otherwise be compiled again by each process and
+#   by each test that rebuilds its jit wrappers. A hit returns the executable a miss would have built, so
+#   no result changes. A size limit turns on JAX's file lock: no process reads an entry still being written.
+# - world/: the tiny world's shards (``tiny_world``), generated once for the session instead of once per
+#   test that reads them.
+_CACHE_ENV = "DYNVLA_TEST_CACHE"
+_OWN_CACHE = not os.environ.get(_CACHE_ENV)  # the session's first process, and no user-named directory
+if _OWN_CACHE:
+  os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="dynvla_test_cache_")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.environ[_CACHE_ENV], "jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.05")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 << 30))
+
 import pytest  # noqa: E402
 
 
@@ -18,13 +38,17 @@ def _tiny_world_cfg():
   return wconfig.get_world_config("tiny", gen_batch=16, num_train=64, num_val=16, num_test=32)
 
 
-_TINY_BATCH = []  # the session's tiny batch, generated at most once (collection or first use)
+def _tiny_world():
+  from dynvla_jax.world import dataset
+  return dataset.WorldDataset(_tiny_world_cfg(), cache_dir=os.path.join(os.environ[_CACHE_ENV], "world"))
+
+
+_TINY_BATCH = []  # the session's tiny batch, read at most once per process (collection or first use)
 
 
 def _tiny_batch():
   if not _TINY_BATCH:
-    from dynvla_jax.world import dataset
-    _TINY_BATCH.append(dataset.generate(_tiny_world_cfg(), "test", 0, 16))
+    _TINY_BATCH.append(_tiny_world().batch("test", 0, 16))
   return _TINY_BATCH[0]
 
 
@@ -46,29 +70,17 @@ def tiny_world_cfg():
 
 
 @pytest.fixture(scope="session")
+def tiny_world():
+  """The tiny world (``tiny_world_cfg``) through the session's shard cache: each split is generated once."""
+  return _tiny_world()
+
+
+@pytest.fixture(scope="session")
 def tiny_batch():
   """The first 16 test samples (two per family) of the tiny world."""
   return _tiny_batch()
 
 
-@pytest.fixture(scope="module")
-def compilation_cache(tmp_path_factory):
-  """JAX's persistent compilation cache in a temporary directory, for one test module.
-
-  Modules that compile the same train step or decode loop several times (a run, then its resumption)
-  use it so that the later compilations of an identical program are read back instead of rebuilt.
-  """
-  import jax
-  from jax.experimental.compilation_cache import compilation_cache as cc
-
-  old = {k: getattr(jax.config, k) for k in ("jax_persistent_cache_min_compile_time_secs",
-                                             "jax_persistent_cache_min_entry_size_bytes")}
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-  jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-  cc.reset_cache()
-  cc.set_cache_dir(str(tmp_path_factory.mktemp("jax_cache")))
-  yield
-  cc.reset_cache()
-  jax.config.update("jax_compilation_cache_dir", None)
-  for k, v in old.items():
-    jax.config.update(k, v)
+def pytest_unconfigure(config):
+  if _OWN_CACHE:
+    shutil.rmtree(os.environ[_CACHE_ENV], ignore_errors=True)

@@ -19,8 +19,6 @@ from dynvla_jax.world import roads
 from dynvla_jax.world import scenario
 from dynvla_jax.world import schema
 
-pytestmark = pytest.mark.usefixtures("compilation_cache")
-
 # One route per family below; every test uses this config, so every compiled function is built once.
 FAMILIES = ("lane_follow", "emergency_brake", "give_way")
 # The animation shows every route, so that its renderer is the one the camera-policy test compiles.

@@ -1,4 +1,4 @@
-"""Every training stage on 8 simulated CPU devices: meshes (8, 1) and (4, 2) against one device.
+"""Every training stage on 8 simulated CPU devices against one device: meshes (8, 1) and (4, 2) (SFT, RFT: (4, 2)).
 
 Not collected by the suite itself (the name does not start with ``test_``): ``test_multi_device.py``
 runs this file in a child pytest with ``XLA_FLAGS=--xla_force_host_platform_device_count=8`` (the flag
@@ -45,6 +45,10 @@ from tests.sharding import linear_task
 from tests.sharding.test_multi_device import SAMPLES_ENV  # the parent's tiny batch, as a shard
 
 MESHES = ("data=8", "data=4,fsdp=2")
+# SFT and RFT, whose steps take the longest to compile, run on (4, 2) only: it splits the batch over
+# `data` and the parameters over `fsdp` at once, which (8, 1) (checked with the tokenizer, the loop and
+# the restores) adds nothing to but a third compilation.
+POLICY_MESHES = ("data=4,fsdp=2",)
 RTOL = 1e-5
 
 pytestmark = pytest.mark.skipif(jax.device_count() != 8, reason="needs 8 (simulated) devices: see the docstring")
@@ -135,16 +139,17 @@ def policy_setup(samples):
   return cfg, fast_tok, vocab, model_cfg
 
 
-def _steps_on_meshes(init_state: state_lib.TrainState, make_step, batches, out_extra=None):
+def _steps_on_meshes(init_state: state_lib.TrainState, make_step, batches, out_extra=None, meshes=MESHES):
   """Run ``make_step(mesh)``: (state, batch, rng) -> ((state, metrics), extra) over ``batches`` on one device
-  and on every mesh, each from the same initial state placed by the rule table; -> {mesh: (state, outputs)}.
+  and on each of ``meshes``, each from the same initial state placed by the rule table; -> {mesh: (state,
+  outputs)}.
 
   A ``make_step`` that returns one function for every mesh lets JAX trace it once (only the lowering and
   compilation depend on the shardings).
   """
   host = jax.device_get(init_state)
   out = {}
-  for spec in ("one",) + MESHES:
+  for spec in ("one",) + meshes:
     mesh = _one_device() if spec == "one" else sharding.make_mesh(spec)
     shardings = sharding.state_shardings(host, mesh)
     state = jax.device_put(host, shardings)
@@ -160,7 +165,7 @@ def _steps_on_meshes(init_state: state_lib.TrainState, make_step, batches, out_e
 
 def _check_against_one_device(runs, keys=("loss",)) -> None:
   want_state, want = runs["one"]
-  for spec in MESHES:
+  for spec in (s for s in runs if s != "one"):
     state, got = runs[spec]
     for (m, _), (m1, _) in zip(got, want):
       for k in keys:
@@ -212,7 +217,8 @@ def test_sft_meshes_match_one_device(tmp_path, samples, policy_setup):
   def with_nothing(st, b, k):
     return step(st, b, k), None
 
-  runs = _steps_on_meshes(init, lambda mesh: with_nothing, [task.batch(s) for s in range(3)])
+  runs = _steps_on_meshes(init, lambda mesh: with_nothing, [task.batch(s) for s in range(3)],
+                          meshes=POLICY_MESHES)
   _check_against_one_device(runs, ("loss", "loss/act", "acc/act", "grad_norm"))
   state = runs["data=4,fsdp=2"][0]
   _restore_on_other_mesh(str(tmp_path / "ck"), state, "data=2,fsdp=4", step=_save(str(tmp_path / "ck"), state))
@@ -255,12 +261,12 @@ def test_rft_steps_and_rollouts_match_one_device(tmp_path, samples, policy_setup
 
     return step_and_rollout
 
-  runs = _steps_on_meshes(init, make_step, batches, out_extra=True)
+  runs = _steps_on_meshes(init, make_step, batches, out_extra=True, meshes=POLICY_MESHES)
   want = runs["one"][1]
   assert min(float(m["groups/zero_advantage"]) for m, _ in want) < 1.0  # some groups carry a gradient
   assert max(float(m["grad_norm"]) for m, _ in want) > 1e-3
   _check_against_one_device(runs, ("loss", "reward/mean", "rollout/length", "grad_norm", "grpo/kl"))
-  for spec in MESHES:
+  for spec in POLICY_MESHES:
     for (_, roll), (_, roll1) in zip(runs[spec][1], want):
       np.testing.assert_array_equal(roll["tokens"], roll1["tokens"], err_msg=spec)
       np.testing.assert_array_equal(roll["mask"], roll1["mask"], err_msg=spec)

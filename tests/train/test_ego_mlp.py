@@ -15,7 +15,6 @@ from dynvla_jax.stages import ego_mlp as stage
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.train import loop
 from dynvla_jax.train import metrics
-from dynvla_jax.world import dataset
 from tests.train import toy
 
 SMALLEST = {"hidden": "32", "num_train": "64", "num_test": "16", "eval_batch": "16", "batch_size": "16",
@@ -23,8 +22,8 @@ SMALLEST = {"hidden": "32", "num_train": "64", "num_test": "16", "eval_batch": "
 
 
 @pytest.fixture(scope="module")
-def world(tiny_world_cfg):
-  return dataset.WorldDataset(tiny_world_cfg)
+def world(tiny_world):
+  return tiny_world
 
 
 def _config(steps, **kw):

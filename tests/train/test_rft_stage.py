@@ -14,14 +14,11 @@ from dynvla_jax.models import policy as policy_lib
 from dynvla_jax.policy import decoding
 from dynvla_jax.stages import rft, sft
 from dynvla_jax.train import loop, metrics
-from dynvla_jax.world import dataset
 
 SFT = {"num_train": "32", "num_test": "8", "log_every": "2", "ckpt_every": "2", "progress": "false",
        "eval.batch_size": "8", "latency_samples": "0", "loop.steps": "2", "cot": "none"}
 RFT = {"num_train": "16", "num_test": "8", "log_every": "1", "ckpt_every": "2", "progress": "false",
        "eval.batch_size": "8", "group": "3"}
-
-pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 
 def test_group_advantages():
@@ -61,8 +58,8 @@ def test_objective_equals_a_hand_computation():
 
 
 @pytest.fixture(scope="module")
-def ds(tiny_world_cfg):
-  return dataset.WorldDataset(tiny_world_cfg)
+def ds(tiny_world):
+  return tiny_world
 
 
 @pytest.fixture(scope="module")
@@ -98,11 +95,16 @@ def test_equal_rewards_and_no_kl_give_zero_gradient(setup, group_rollout):
   grpo = dataclasses.replace(grpo, beta=0.0)
   adv, _ = rft.group_advantages(jnp.full((4, 3), 0.7), grpo.adv_eps)
   roll = {**roll, "adv": adv.reshape(-1)}
-  grads = jax.grad(lambda p: rft.make_loss(model, grpo)(p, roll, batch)[0])(planner.params)
-  assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(grads)) == 0.0
-  with_kl = jax.grad(lambda p: rft.make_loss(model, dataclasses.replace(grpo, beta=1.0))(p, roll, batch)[0])
+
+  @jax.jit  # both gradients in one program (run op by op, the two backward passes took ~45 s)
+  def grads(p):
+    grad = lambda g: jax.grad(lambda q: rft.make_loss(model, g)(q, roll, batch)[0])(p)
+    return grad(grpo), grad(dataclasses.replace(grpo, beta=1.0))
+
+  no_kl, with_kl = grads(planner.params)
+  assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(no_kl)) == 0.0
   # KL at equality has zero gradient too (d = 0 is its minimum): the reference is the policy itself.
-  assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(with_kl(planner.params))) < 1e-6
+  assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(with_kl)) < 1e-6
 
 
 def test_vmapped_rollouts_equal_looped_rollouts(setup, group_rollout):

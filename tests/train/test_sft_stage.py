@@ -17,7 +17,6 @@ from dynvla_jax.stages import sft
 from dynvla_jax.stages import tokenizer as tok_stage
 from dynvla_jax.train import loop
 from dynvla_jax.train import metrics
-from dynvla_jax.world import dataset
 
 TOK = {"hidden": "32", "mlp_dim": "64", "action_hidden": "16", "data.source": "synthetic", "train_pool": "8",
        "val_size": "2", "eval.batch_size": "8", "figure_examples": "2", "log_every": "1", "ckpt_every": "2",
@@ -37,10 +36,8 @@ def tok_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def ds(tiny_world_cfg):
-  return dataset.WorldDataset(tiny_world_cfg)
-
-pytestmark = pytest.mark.usefixtures("compilation_cache")
+def ds(tiny_world):
+  return tiny_world
 
 
 def _cfg(steps, **kw):

@@ -1,8 +1,7 @@
 """Stage 1 end to end on tiny synthetic data: train, resume, summary, figures, loader; exact resume.
 
-These tests compile the tokenizer's train step several times with identical programs, so the module
-uses JAX's persistent compilation cache (the ``compilation_cache`` fixture of conftest.py): the second
-and later compilations of an identical program are read back instead of rebuilt.
+These tests compile the tokenizer's train step several times with identical programs; the session's
+persistent compilation cache (conftest.py) reads the second and later ones back instead of rebuilding them.
 """
 
 import json
@@ -21,9 +20,6 @@ from dynvla_jax.train import metrics
 SMALLEST = {"hidden": "32", "mlp_dim": "64", "action_hidden": "16", "data.source": "synthetic",
             "train_pool": "12", "val_size": "3", "eval.batch_size": "8", "figure_examples": "3",
             "log_every": "1", "ckpt_every": "2", "progress": "false", "decay_steps": "4"}
-
-
-pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 
 def _config(steps, **kw):
