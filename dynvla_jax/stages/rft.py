@@ -332,10 +332,12 @@ def make_loss(model: policy_lib.Policy, grpo: GRPOConfig):
 
 
 def make_train_step(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables,
-                    grpo: GRPOConfig, mesh: jax.sharding.Mesh | None = None):
+                    grpo: GRPOConfig, mesh: jax.sharding.Mesh | None = None, return_rollout: bool = False):
   """(tx, lr) -> the pure RFT step (state, batch, rng) -> (state, metrics) for ``loop.Task.train_step``.
 
   ``mesh``: the training mesh, so that the rollouts are sharded over its data-parallel axes.
+  ``return_rollout``: the step returns ((state, metrics), rollout), for checks of the rollouts themselves
+  (e.g. across meshes) without compiling a second rollout beside the step's.
   """
   loss_fn = make_loss(model, grpo)
 
@@ -359,7 +361,8 @@ def make_train_step(model: policy_lib.Policy, vocab: vocab_lib.Vocab, tables: fa
                  "param_norm": optax.tree.norm(params)}
       if lr is not None:
         metrics["lr"] = lr(state.step)
-      return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+      out = state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+      return (out, roll) if return_rollout else out
 
     return step
 

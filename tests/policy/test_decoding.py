@@ -35,6 +35,16 @@ def setup(fast_tok):
   return vocab, cfg, params, obs, txt
 
 
+def _jit_apply(model):
+  """``model.apply`` with the parameters, compiled: run op by op, a forward pass compiles each of its
+  kernels on its own, which took most of these tests' time."""
+  return jax.jit(lambda params, *args, method=None: model.apply({"params": params}, *args, method=method),
+                 static_argnames="method")
+
+
+_sequence_logps = jax.jit(decoding.sequence_logps, static_argnums=0)  # the model is static
+
+
 def _run(fn, setup, config, key=0):
   vocab, cfg, params, obs, txt = setup
   model = policy_lib.Policy(cfg)
@@ -62,17 +72,17 @@ def test_teacher_forcing_with_explicit_inputs(setup):
   """``inputs`` replaces targets[:, :-1] as what is fed: the same ids give the same logits; a changed id
   changes only the logits at and after it (causal targets); a wrong shape is a clear error."""
   vocab, cfg, params, obs, txt = setup
-  model = policy_lib.Policy(cfg)
+  apply = _jit_apply(policy_lib.Policy(cfg))
   y = jnp.asarray(np.random.default_rng(1).integers(0, vocab.size, (B, vocab.max_len)), jnp.int32)
   args = (jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state), y)
-  base = model.apply({"params": params}, *args)
-  np.testing.assert_array_equal(model.apply({"params": params}, *args, y[:, :-1]), base)
+  base = apply(params, *args)
+  np.testing.assert_array_equal(apply(params, *args, y[:, :-1]), base)
   changed = y[:, :-1].at[:, 5].set((y[:, 5] + 1) % vocab.size)
-  out = model.apply({"params": params}, *args, changed)
+  out = apply(params, *args, changed)
   np.testing.assert_allclose(out[:, :6], base[:, :6], atol=1e-5)  # logit i reads inputs < i
   assert not np.allclose(out[:, 6:], base[:, 6:], atol=1e-5)
   with pytest.raises(ValueError, match="inputs of shape"):
-    model.apply({"params": params}, *args, y)
+    apply(params, *args, y)
 
 
 def _one_masked_sequence(model, images, text_ids, ego_state, targets):
@@ -90,23 +100,23 @@ def test_teacher_forcing_equals_one_masked_sequence_and_groups_share_their_prefi
   """``Policy.__call__`` runs the prefix as its own stream (once per context, the last layer only at BOS);
   its logits equal one masked sequence's, and G target rows per context equal G repeated contexts."""
   vocab, cfg, params, obs, txt = setup
-  model = policy_lib.Policy(cfg)
+  apply = _jit_apply(policy_lib.Policy(cfg))
   g = 3
   y = jnp.asarray(np.random.default_rng(2).integers(0, vocab.size, (B * g, vocab.max_len)), jnp.int32)
   ctx = (jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state))
   rep = [jnp.repeat(x, g, axis=0) for x in ctx]
-  ref = model.apply({"params": params}, *rep, y, method=_one_masked_sequence)
-  np.testing.assert_allclose(model.apply({"params": params}, *rep, y), ref, atol=1e-5)
-  np.testing.assert_allclose(model.apply({"params": params}, *ctx, y), ref, atol=1e-5)
+  ref = apply(params, *rep, y, method=_one_masked_sequence)
+  np.testing.assert_allclose(apply(params, *rep, y), ref, atol=1e-5)
+  np.testing.assert_allclose(apply(params, *ctx, y), ref, atol=1e-5)
   with pytest.raises(ValueError, match="multiple of the 4 contexts"):
-    model.apply({"params": params}, *ctx, y[:B + 1])
+    apply(params, *ctx, y[:B + 1])
 
 
 def test_logps_are_the_teacher_forced_log_probs(setup):
   vocab, cfg, params, obs, txt = setup
   gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, constrained=True), key=3)
-  tf = decoding.sequence_logps(policy_lib.Policy(cfg), params, jnp.asarray(obs.images), txt,
-                               jnp.asarray(obs.ego_state), gen.tokens)
+  tf = _sequence_logps(policy_lib.Policy(cfg), params, jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state),
+                       gen.tokens)
   live = np.arange(vocab.max_len)[None] < np.asarray(gen.length)[:, None]
   np.testing.assert_allclose(np.asarray(tf)[live], np.asarray(gen.logps)[live], atol=1e-4)
   assert np.all(np.asarray(gen.logps)[~live] == 0.0)
@@ -237,7 +247,7 @@ def test_symbol_position_decoding_matches_teacher_forcing(setup):
   args = (jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state))
   conf = decoding.DecodeConfig(temperature=1.0, constrained=True)
   gen = jax.jit(lambda p, k: decoding.generate(model, p, vocab, *args, k, conf))(params, jax.random.key(3))
-  tf = decoding.sequence_logps(model, params, *args, gen.tokens)
+  tf = _sequence_logps(model, params, *args, gen.tokens)
   live = np.arange(vocab.max_len)[None] < np.asarray(gen.length)[:, None]
   assert np.asarray(vocab.symbols_per_id())[np.asarray(gen.tokens)].sum(-1).tolist() == [vocab.num_symbols] * B
   np.testing.assert_allclose(np.asarray(tf)[live], np.asarray(gen.logps)[live], atol=1e-4)

@@ -251,15 +251,8 @@ def test_rft_steps_and_rollouts_match_one_device(tmp_path, samples, policy_setup
   init, _ = state_lib.init_train_state(lambda rng, p: (p, {"ref": p}), tx, jax.random.key(0), _one_device(),
                                        sharding.put_replicated(params, _one_device()))
 
-  def make_step(mesh):  # the step and its own rollout, returned for the comparison
-    step = rft.make_train_step(model, vocab, tables, rcfg.grpo, mesh)(tx, None)
-
-    def step_and_rollout(state, batch, rng):
-      roll, _ = rft.rollout(model, vocab, tables, rcfg.grpo, state.params, state.extra["ref"], batch,
-                            jax.random.fold_in(rng, state.step), mesh)
-      return step(state, batch, rng), roll
-
-    return step_and_rollout
+  def make_step(mesh):  # the step, also returning its rollout for the comparison
+    return rft.make_train_step(model, vocab, tables, rcfg.grpo, mesh, return_rollout=True)(tx, None)
 
   runs = _steps_on_meshes(init, make_step, batches, out_extra=True, meshes=POLICY_MESHES)
   want = runs["one"][1]

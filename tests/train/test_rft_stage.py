@@ -13,7 +13,7 @@ import pytest
 from dynvla_jax.models import policy as policy_lib
 from dynvla_jax.policy import decoding
 from dynvla_jax.stages import rft, sft
-from dynvla_jax.train import loop, metrics
+from dynvla_jax.train import loop, metrics, sharding
 
 SFT = {"num_train": "32", "num_test": "8", "log_every": "2", "ckpt_every": "2", "progress": "false",
        "eval.batch_size": "8", "latency_samples": "0", "loop.steps": "2", "cot": "none"}
@@ -185,12 +185,13 @@ def test_non_finite_loss_stops_with_the_last_good_checkpoint(tmp_path, sft_dir, 
   cfg = rft.get_config("tiny", **RFT)
   poisoned = jax.tree.map(lambda x: np.full(x.shape, np.nan, x.dtype), jax.device_get(planner.params))
   model = policy_lib.Policy(planner.config)
+  mesh = sharding.make_mesh()  # as rft.main's: the same program as the stage test's step (a cache hit)
   task = loop.Task(init=lambda rng, p: (p, {"ref": p}), init_batch=lambda: poisoned, loss=None,
                    batch=lambda s: ctx.batch(np.arange(2), planner.vocab),
-                   train_step=rft.make_train_step(model, planner.vocab, planner.tables, cfg.grpo),
+                   train_step=rft.make_train_step(model, planner.vocab, planner.tables, cfg.grpo, mesh),
                    loss_terms=("loss",))
   with pytest.raises(metrics.NonFiniteLossError, match="loss"):
-    loop.train(task, cfg.optim, dataclasses.replace(cfg.loop, steps=2), str(tmp_path / "nan"))
+    loop.train(task, cfg.optim, dataclasses.replace(cfg.loop, steps=2), str(tmp_path / "nan"), mesh=mesh)
   assert not os.path.isdir(os.path.join(tmp_path, "nan", "checkpoints")) or not os.listdir(
       os.path.join(tmp_path, "nan", "checkpoints"))
 

@@ -72,36 +72,29 @@ def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
 
 
 def test_without_cot_needs_no_tokenizer(tmp_path, ds):
-  """(Also the FAST symbol-position option end to end: the vocabulary's tables reach the saved policy.)"""
+  """Also, end to end: the `small` preset's FAST without BPE (one action id per DCT symbol: the vocabulary
+  reserves only the alphabet, and the fitted tokenizer saved in the workdir is what the policy loads), the
+  ordinal soft action targets (which need it) and the FAST symbol-position option (the vocabulary's tables
+  reach the saved policy). The dynamics test and the RFT tests' SFT run keep BPE."""
   wd = str(tmp_path / "none")
-  s = sft.main(_cfg(2, cot="none", **{"model.symbol_position": "true"}), wd, ds=ds)
+  opts = {"model.symbol_position": "true", "fast.bpe": "false", "loss.act_smoothing": "1.0"}
+  s = sft.main(_cfg(2, cot="none", **opts), wd, ds=ds)
   assert s["cot"] == "none" and s["horizon"] == 0 and "dynamics_accuracy" not in s
   assert 0.0 <= s["validity"] <= 1.0 and np.isfinite(s["overall"]["pdms"])
+  assert json.load(open(os.path.join(wd, "config.json")))["loss"]["act_smoothing"] == 1.0
   planner, _ = sft.load(wd)
   assert planner.vocab.action_start == 1 and planner.vocab.num_dyn_tokens == 0
+  tok = fast.load(os.path.join(wd, "fast"))
+  assert tok.config.bpe is False and planner.vocab.num_actions == tok.alphabet_size
+  assert set(planner.vocab.action_symbols) == {1}
   c, v = planner.config, planner.vocab
   assert c.symbol_position and c.fast_offset == v.action_offset and c.fast_symbols == v.action_symbols
   assert c.num_symbols == v.num_symbols and "symbol_embedding" in planner.params
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   assert "loss/dyn" in rows[0] and rows[0]["loss/dyn"] == 0.0  # no dynamics segment to learn
   # Without a CoT the CoT input noise changes nothing, so the finished run is reused, not refused.
-  again = sft.main(_cfg(2, cot="none", **{"model.symbol_position": "true", "loss.cot_input_noise": "0.5"}),
-                   wd, ds=ds)
+  again = sft.main(_cfg(2, cot="none", **opts, **{"loss.cot_input_noise": "0.5"}), wd, ds=ds)
   assert again["training"]["resumed_from"] == 2 and again["overall"] == s["overall"]
-
-
-def test_fast_without_bpe_end_to_end(tmp_path, ds):
-  """The `small` preset's FAST (no BPE): one action id per DCT symbol, the vocabulary reserves only the
-  alphabet, and the fitted tokenizer saved in the workdir is what the policy loads."""
-  wd = str(tmp_path / "plain")
-  # (With the ordinal soft action targets, which need it.)
-  s = sft.main(_cfg(2, cot="none", **{"fast.bpe": "false", "loss.act_smoothing": "1.0"}), wd, ds=ds)
-  assert np.isfinite(s["overall"]["pdms"]) and 0.0 <= s["validity"] <= 1.0
-  assert json.load(open(os.path.join(wd, "config.json")))["loss"]["act_smoothing"] == 1.0
-  planner, _ = sft.load(wd)
-  tok = fast.load(os.path.join(wd, "fast"))
-  assert tok.config.bpe is False and planner.vocab.num_actions == tok.alphabet_size
-  assert set(planner.vocab.action_symbols) == {1}
 
 
 def _vocab(symbols=(1,) * 6):
