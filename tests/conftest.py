@@ -1,5 +1,6 @@
 """Shared fixtures. Tests run on CPU with fixed PRNG keys; world batches are generated once per session."""
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -19,8 +20,8 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 #   stage's train step when a test resumes its run) would otherwise be compiled again by each process and
 #   by each test that rebuilds its jit wrappers. A hit returns the executable a miss would have built, so
 #   no result changes. A size limit turns on JAX's file lock: no process reads an entry still being written.
-# - world/: the tiny world's shards (``tiny_world``), generated once for the session instead of once per
-#   test that reads them.
+# - world-DIGEST/: the tiny world's shards (``tiny_world``), generated once for the session instead of once
+#   per test that reads them (DIGEST: of the world code, so a kept directory never serves an older world).
 _CACHE_ENV = "DYNVLA_TEST_CACHE"
 _OWN_CACHE = not os.environ.get(_CACHE_ENV)  # the session's first process, and no user-named directory
 if _OWN_CACHE:
@@ -38,9 +39,23 @@ def _tiny_world_cfg():
   return wconfig.get_world_config("tiny", gen_batch=16, num_train=64, num_val=16, num_test=32)
 
 
+def _world_code_digest() -> str:
+  """A digest of the code that makes the world's samples: a kept DYNVLA_TEST_CACHE never serves shards of
+  an older world generator (the shard cache itself is keyed by the world config only)."""
+  root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "dynvla_jax")
+  h = hashlib.sha256()
+  for package in ("world", "metrics"):  # the generator imports the PDM scorer's geometry
+    for name in sorted(os.listdir(os.path.join(root, package))):
+      if name.endswith(".py"):
+        with open(os.path.join(root, package, name), "rb") as f:
+          h.update(name.encode() + f.read())
+  return h.hexdigest()[:16]
+
+
 def _tiny_world():
   from dynvla_jax.world import dataset
-  return dataset.WorldDataset(_tiny_world_cfg(), cache_dir=os.path.join(os.environ[_CACHE_ENV], "world"))
+  cache = os.path.join(os.environ[_CACHE_ENV], f"world-{_world_code_digest()}")
+  return dataset.WorldDataset(_tiny_world_cfg(), cache_dir=cache)
 
 
 _TINY_BATCH = []  # the session's tiny batch, read at most once per process (collection or first use)
