@@ -1,5 +1,6 @@
 """Shared fixtures. Tests run on CPU with fixed PRNG keys; world batches are generated once per session."""
 
+import fcntl
 import hashlib
 import os
 import shutil
@@ -54,8 +55,18 @@ def _world_code_digest() -> str:
 
 def _tiny_world():
   from dynvla_jax.world import dataset
+
+  class SessionWorld(dataset.WorldDataset):
+    """Reads under a lock shared by the session's processes: while one generates a shard the others
+    wait for it instead of generating (and compiling the generator for) the same samples."""
+
+    def batch(self, split, start, size):
+      with open(self.cache_dir + ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return super().batch(split, start, size)
+
   cache = os.path.join(os.environ[_CACHE_ENV], f"world-{_world_code_digest()}")
-  return dataset.WorldDataset(_tiny_world_cfg(), cache_dir=cache)
+  return SessionWorld(_tiny_world_cfg(), cache_dir=cache)
 
 
 _TINY_BATCH = []  # the session's tiny batch, read at most once per process (collection or first use)

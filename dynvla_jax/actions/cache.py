@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 import zipfile
 from typing import Any
 
 import numpy as np
 
+from dynvla_jax import files
 from dynvla_jax.actions import fast
 
 _CACHE_VERSION = 1
@@ -87,16 +87,5 @@ def encode_cached(tokenizer: fast.FastTokenizer, trajectories: Any, cache_path: 
   ids, lengths = tokenizer.encode_batch(trajectories, pad_id=pad_id)
   directory = os.path.dirname(os.path.abspath(path))
   os.makedirs(directory, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix=os.path.basename(path) + ".", suffix=".tmp")
-  try:
-    with os.fdopen(fd, "wb") as f:
-      np.savez(f, key=np.array(key), ids=ids, lengths=lengths)
-      f.flush()
-      os.fsync(f.fileno())
-    os.chmod(tmp, 0o644)  # mkstemp makes the file private; a cache is shared like any other output
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
+  files.atomic_write(path, lambda f: np.savez(f, key=np.array(key), ids=ids, lengths=lengths))
   return ids, lengths

@@ -23,13 +23,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
-from typing import IO, Callable, Iterator, Protocol
+from typing import Iterator, Protocol
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dynvla_jax import files
 from dynvla_jax.world import config as wconfig
 from dynvla_jax.world import generate as gen
 from dynvla_jax.world import schema
@@ -231,7 +231,7 @@ def _dummy_sample() -> schema.Sample:
 
 def save_shard(path: str, sample: schema.Sample) -> None:
   """Write a shard atomically (temporary file, then rename)."""
-  _atomic_write(path, lambda f: np.savez(f, **_flatten(sample)))
+  files.atomic_write(path, lambda f: np.savez(f, **_flatten(sample)))
 
 
 def load_shard(path: str) -> schema.Sample:
@@ -270,21 +270,4 @@ def config_hash(cfg: wconfig.WorldConfig) -> str:
 
 
 def _atomic_write_text(path: str, text: str) -> None:
-  _atomic_write(path, lambda f: f.write(text.encode()))
-
-
-def _atomic_write(path: str, write: Callable[[IO[bytes]], object]) -> None:
-  """``write`` into a temporary file of this process beside ``path``, then rename it: a reader never sees
-  a partial file, and processes filling one cache at once (runs sharing ``data.world_cache_dir``, test
-  workers) never write into each other's file."""
-  fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", prefix=os.path.basename(path) + ".",
-                             suffix=".tmp")
-  try:
-    with os.fdopen(fd, "wb") as f:
-      write(f)
-    os.chmod(tmp, 0o644)  # mkstemp makes the file private; a cache is shared like any other output
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
+  files.atomic_write(path, lambda f: f.write(text.encode()))

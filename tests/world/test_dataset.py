@@ -6,6 +6,7 @@ import jax
 import numpy as np
 import pytest
 
+from dynvla_jax import files
 from dynvla_jax.world import dataset
 
 
@@ -58,3 +59,19 @@ def test_iterate_world(tiny_world_cfg, tiny_batch):
   assert [b.family.shape[0] for b in train] == [4, 4]
   with pytest.raises(ValueError, match="batch_size"):
     next(dataset.iterate(tiny_world_cfg, "test", 0))
+
+
+def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path):
+  path = str(tmp_path / "shard.bin")
+  files.atomic_write(path, lambda f: f.write(b"old"))
+
+  def fails_half_way(f):
+    f.write(b"partial")
+    raise RuntimeError("disk full")
+
+  with pytest.raises(RuntimeError, match="disk full"):
+    files.atomic_write(path, fails_half_way)
+  with open(path, "rb") as f:
+    assert f.read() == b"old"
+  assert os.listdir(tmp_path) == ["shard.bin"]  # no temporary file left behind
+  assert os.stat(path).st_mode & 0o777 == 0o644  # readable like any other output, not mkstemp's 0o600
