@@ -27,3 +27,8 @@ def atomic_write(path: str, write: Callable[[IO[bytes]], object]) -> None:
     if os.path.exists(tmp):
       os.remove(tmp)
     raise
+
+
+def atomic_write_text(path: str, text: str) -> None:
+  """``atomic_write`` of a UTF-8 text."""
+  atomic_write(path, lambda f: f.write(text.encode("utf-8")))

@@ -1,6 +1,7 @@
 """Shared fixtures. Tests run on CPU with fixed PRNG keys; world batches are generated once per session."""
 
 import fcntl
+import functools
 import hashlib
 import os
 import shutil
@@ -53,7 +54,9 @@ def _world_code_digest() -> str:
   return h.hexdigest()[:16]
 
 
+@functools.lru_cache(maxsize=None)
 def _tiny_world():
+  """One per process (the session fixture and the tiny batch share it)."""
   from dynvla_jax.world import dataset
 
   class SessionWorld(dataset.WorldDataset):

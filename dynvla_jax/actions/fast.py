@@ -83,6 +83,7 @@ import numpy as np
 from tokenizers import Tokenizer, models, trainers
 
 from dynvla_jax import checks
+from dynvla_jax import files
 
 HORIZON = 8  # poses per trajectory (NAVSIM: 8 poses at 0.5 s)
 POSE_DIM = 3  # (x, y, heading)
@@ -500,9 +501,9 @@ class FastTokenizer:
   def save(self, directory: str | os.PathLike) -> None:
     """Writes ``fast_bpe.json`` (the tokenizers model) and ``fast_tokenizer.json`` (stats, config)."""
     os.makedirs(directory, exist_ok=True)
-    _atomic_write_text(os.path.join(directory, BPE_FILE), self.bpe.to_str(pretty=True))
+    files.atomic_write_text(os.path.join(directory, BPE_FILE), self.bpe.to_str(pretty=True))
     meta = dict(self._meta(), fingerprint=self.fingerprint)
-    _atomic_write_text(os.path.join(directory, META_FILE), json.dumps(meta, indent=2, sort_keys=True))
+    files.atomic_write_text(os.path.join(directory, META_FILE), json.dumps(meta, indent=2, sort_keys=True))
 
 
 def load(directory: str | os.PathLike) -> FastTokenizer:
@@ -614,15 +615,6 @@ def _batch_size(x: Any) -> int:
     return len(x)
   except TypeError:
     return 0
-
-
-def _atomic_write_text(path: str, text: str) -> None:
-  tmp = f"{path}.tmp.{os.getpid()}"
-  with open(tmp, "w", encoding="utf-8") as f:
-    f.write(text)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
 
 
 def naive_binning_error(train: Any, test: Any, bins: int = 256) -> tuple[float, float]:

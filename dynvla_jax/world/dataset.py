@@ -126,7 +126,7 @@ class WorldDataset:
       os.makedirs(d, exist_ok=True)
       manifest = os.path.join(d, "manifest.json")
       if not os.path.exists(manifest):
-        _atomic_write_text(manifest, json.dumps({"config": _jsonable(self.cfg.to_dict()),
+        files.atomic_write_text(manifest, json.dumps({"config": _jsonable(self.cfg.to_dict()),
                                                  "shard_size": self.shard_size}, indent=1))
       data = generate(self.cfg, split, shard * self.shard_size, self._shard_len(split, shard))
       save_shard(path, data)
@@ -267,7 +267,3 @@ def config_hash(cfg: wconfig.WorldConfig) -> str:
   d = cfg.to_dict()
   blob = json.dumps(_jsonable(d), sort_keys=True).encode()
   return hashlib.sha256(blob).hexdigest()[:12]
-
-
-def _atomic_write_text(path: str, text: str) -> None:
-  files.atomic_write(path, lambda f: f.write(text.encode()))
