@@ -34,7 +34,9 @@ import datetime
 import hashlib
 import json
 import os
+import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -51,13 +53,14 @@ STATE_FILE = "pipeline.json"
 # Override prefixes: "sft" / "rft" reach both runs of the stage, "sft_none" etc. one of them.
 GROUPS: tuple[str, ...] = ("tokenizer", "sft", "sft_none", "sft_dynamics", "ego_mlp", "rft", "rft_none",
                            "rft_dynamics")
-# Measured wall time of each stage on the 2-core CPU machine (seconds), for the time estimate.
+# Measured wall time of each stage alone on the 2-core CPU machine (seconds), for the time estimate.
 EXPECTED_SECONDS: dict[str, dict[str, float]] = {
     "tiny": {"world": 10, "tokenizer": 25, "fast": 3, "tokens": 5, "sft_none": 25, "sft_dynamics": 30,
              "ego_mlp": 10, "rft_none": 25, "rft_dynamics": 30, "evaluation": 25, "closed_loop": 75,
              "report": 5},
-    "small": {"world": 40, "tokenizer": 470, "fast": 15, "tokens": 60, "sft_none": 340, "sft_dynamics": 400,
-              "ego_mlp": 60, "rft_none": 300, "rft_dynamics": 420, "evaluation": 60, "closed_loop": 240,
+    # The 8a33de9 `make run`, one stage at a time.
+    "small": {"world": 64, "tokenizer": 781, "fast": 53, "tokens": 75, "sft_none": 477, "sft_dynamics": 578,
+              "ego_mlp": 39, "rft_none": 278, "rft_dynamics": 377, "evaluation": 19, "closed_loop": 243,
               "report": 10},
 }
 
@@ -76,6 +79,10 @@ class Stage:
   # Files (relative to the workdir) that a finished run of the stage leaves: while one is missing, e.g.
   # after the stage's folder was moved aside to train it afresh, the stage is not finished.
   outputs: tuple[str, ...] = ()
+  # The stages whose outputs this one reads (or a function of the context giving them, when that depends
+  # on the config); None: every stage before it. The parallel runner starts a stage once these have
+  # finished, and a config-less stage's fingerprint follows them (and what they need in turn).
+  needs: tuple[str, ...] | Callable[["Context"], tuple[str, ...]] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,9 +194,13 @@ def fit_fast(ctx: Context) -> dict[str, Any]:
 
 
 def _tokens(ctx: Context) -> dict[str, Any]:
+  """The SFT data of the runs that read the frozen tokenizer (the Dynamics CoT's tokens; the no-CoT run
+  builds its own data when it starts, as it needs no tokenizer)."""
   from dynvla_jax.stages import sft
   out = {}
   for cot in ("none", "dynamics"):
+    if not sft_config(ctx, cot).data.tokenizer_dir:
+      continue
     data = sft.prepare(sft_config(ctx, cot), ctx.path("cache", "sft"))
     out[cot] = {"train": len(data["train"]), "test": len(data["test"])}
   return out
@@ -259,27 +270,39 @@ def _ablation_digests(workdir: str) -> dict[str, str]:
   return out
 
 
+def _sft_none_needs(ctx: Context) -> tuple[str, ...]:
+  """The no-CoT run reads the FAST ids, and the tokenizer's encoder only with ``encoder_init``."""
+  return ("fast", "tokens") if sft_config(ctx, "none").data.tokenizer_dir else ("fast",)
+
+
 STAGES: tuple[Stage, ...] = (
-    Stage("world", "world preview", _world, lambda c: world_config(c), outputs=("world/summary.json",)),
+    Stage("world", "world preview", _world, lambda c: world_config(c), outputs=("world/summary.json",),
+          needs=()),
     Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config,
-          outputs=("tokenizer/summary.json",)),
+          outputs=("tokenizer/summary.json",), needs=("world",)),
     Stage("fast", "FAST action tokenizer fit", fit_fast, lambda c: sft_config(c, "dynamics").fast,
-          outputs=(f"fast/{fast.META_FILE}",)),
+          outputs=(f"fast/{fast.META_FILE}",), needs=("world",)),
     Stage("tokens", "dynamics-token caching", _tokens,
-          lambda c: [sft_config(c, "none").data, sft_config(c, "dynamics").data, tokenizer_config(c)]),
+          lambda c: [sft_config(c, "none").data, sft_config(c, "dynamics").data, tokenizer_config(c)],
+          needs=("tokenizer", "fast")),
     Stage("sft_none", "SFT w/o CoT (stage 2)", _sft("none"), lambda c: sft_config(c, "none"),
-          outputs=("sft_none/summary.json",)),
+          outputs=("sft_none/summary.json",), needs=_sft_none_needs),
     Stage("sft_dynamics", "SFT with Dynamics CoT (stage 2)", _sft("dynamics"),
-          lambda c: [sft_config(c, "dynamics"), tokenizer_config(c)], outputs=("sft_dynamics/summary.json",)),
-    Stage("ego_mlp", "ego-status MLP baseline", _ego_mlp, ego_mlp_config, outputs=("ego_mlp/summary.json",)),
+          lambda c: [sft_config(c, "dynamics"), tokenizer_config(c)], outputs=("sft_dynamics/summary.json",),
+          needs=("tokens",)),
+    Stage("ego_mlp", "ego-status MLP baseline", _ego_mlp, ego_mlp_config, outputs=("ego_mlp/summary.json",),
+          needs=("world",)),
     Stage("rft_none", "GRPO on SFT w/o CoT (stage 3)", _rft("none"),
-          lambda c: [rft_config(c, "none"), sft_config(c, "none")], outputs=("rft_none/summary.json",)),
+          lambda c: [rft_config(c, "none"), sft_config(c, "none")], outputs=("rft_none/summary.json",),
+          needs=("sft_none",)),
     Stage("rft_dynamics", "GRPO on SFT with Dynamics CoT (stage 3)", _rft("dynamics"),
           lambda c: [rft_config(c, "dynamics"), sft_config(c, "dynamics"), tokenizer_config(c)],
-          outputs=("rft_dynamics/summary.json",)),
-    Stage("evaluation", "evaluation on the test split", _evaluation, None, outputs=("evaluation/summary.json",)),
+          outputs=("rft_dynamics/summary.json",), needs=("sft_dynamics",)),
+    Stage("evaluation", "evaluation on the test split", _evaluation, None, outputs=("evaluation/summary.json",),
+          needs=POLICY_RUNS + ("ego_mlp",)),
+    # It drives DynVLA only (the expert and constant velocity need nothing trained).
     Stage("closed_loop", "closed-loop driving (Bench2Drive-style)", _closed_loop, None,
-          outputs=("closed_loop/summary.json",)),
+          outputs=("closed_loop/summary.json",), needs=("rft_dynamics",)),
     Stage("report", "report", _report, None, inputs=lambda c: _ablation_digests(c.workdir),
           outputs=("report.md",)),
 )
@@ -363,8 +386,54 @@ def _will_rerun(ctx: Context, stage: Stage, state: Mapping[str, Any]) -> bool:
                                                  _fingerprint(ctx, stage, ()), ctx, stage)
 
 
-def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, float]) -> float | None:
-  """Seconds left: the expected times of ``todo`` scaled by (actual / expected) of the stages run so far."""
+# Measured on the 2-core CPU machine: two stages side by side each run at 0.62 of their speed alone
+# (100 steps of the small no-CoT SFT: 2.05 + 2.04 steps/s against 3.31 alone), i.e. 1.24x the
+# throughput of one; k > 2 stages share that throughput. For the time estimate only.
+PARALLEL_THROUGHPUT = 1.24
+
+
+def stage_rate(k: int) -> float:
+  """The speed of each of ``k`` concurrent stages relative to one stage alone (the estimate's model)."""
+  return 1.0 if k <= 1 else PARALLEL_THROUGHPUT / k
+
+
+def simulate(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]], jobs: int,
+             priority: Mapping[str, float] | None = None) -> float:
+  """Wall seconds to run stages of these (solo) durations with at most ``jobs`` at once, each starting
+  when its ``needs`` among them finished, the ready ones by descending ``priority``, at ``stage_rate``."""
+  left = {n: max(float(t), 0.0) for n, t in seconds.items()}
+  prio = priority or {}
+  done: set[str] = set()
+  running: list[str] = []
+  clock = 0.0
+  while left:
+    ready = [n for n in left if n not in running and all(d in done or d not in left for d in needs.get(n, ()))]
+    ready.sort(key=lambda n: -prio.get(n, 0.0))
+    running += ready[:max(jobs - len(running), 0)]
+    if not running:  # unsatisfiable needs (a cycle): count the rest as sequential
+      return clock + sum(left.values())
+    rate = stage_rate(len(running))
+    dt = min(left[n] for n in running) / rate
+    clock += dt
+    for n in list(running):
+      left[n] -= dt * rate
+      if left[n] <= 1e-9:
+        running.remove(n)
+        done.add(n)
+        del left[n]
+  return clock
+
+
+def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, float], *,
+                       needs: Mapping[str, Sequence[str]] | None = None, jobs: int = 1,
+                       started: Mapping[str, float] | None = None) -> float | None:
+  """Seconds left: the expected times of ``todo`` scaled by (actual / expected) of the stages run so far.
+
+  ``done_now``: solo-equivalent seconds of the stages finished in this invocation (wall seconds times
+  ``stage_rate`` of the concurrency they ran at). With ``jobs`` > 1 the stages are scheduled as the
+  parallel runner does (``needs``), and ``started`` gives the solo-equivalent seconds the running ones
+  have already had.
+  """
   table = EXPECTED_SECONDS.get(preset)
   if table is None:
     return None
@@ -372,12 +441,91 @@ def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, 
   spent = sum(done_now[s] for s in known)
   expected = sum(table[s] for s in known)
   factor = spent / expected if spent > 0 and expected > 0 else 1.0
-  return factor * sum(table.get(s, 0.0) for s in todo)
+  started = started or {}
+  # A running stage has at least a few seconds left, however far past its expected time it is.
+  seconds = {s: max(factor * table.get(s, 0.0) - started.get(s, 0.0), 5.0 if s in started else 0.0)
+             for s in todo}
+  if jobs <= 1 or needs is None:
+    return sum(seconds.values())
+  return simulate(seconds, needs, jobs, critical_paths(table, needs))
+
+
+def critical_paths(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]]) -> dict[str, float]:
+  """Per stage, its expected seconds plus the longest chain of stages after it (the runner starts the
+  ready stage with the longest first)."""
+  after: dict[str, list[str]] = {n: [] for n in needs}
+  for n, ds in needs.items():
+    for d in ds:
+      after.setdefault(d, []).append(n)
+  memo: dict[str, float] = {}
+
+  def cp(n: str, seen: frozenset = frozenset()) -> float:
+    if n not in memo:
+      memo[n] = seconds.get(n, 1.0) + max((cp(m, seen | {n}) for m in after.get(n, ()) if m not in seen),
+                                          default=0.0)
+    return memo[n]
+
+  return {n: cp(n) for n in needs}
 
 
 # Runner ---------------------------------------------------------------------------------------------
+def stage_needs(ctx: Context, stage: Stage) -> tuple[str, ...]:
+  """The stages ``stage`` reads (``Stage.needs``; None: every stage before it in the pipeline)."""
+  order = [s.name for s in STAGES]
+  if stage.needs is None:
+    return tuple(order[:order.index(stage.name)]) if stage.name in order else ()
+  return tuple(stage.needs(ctx) if callable(stage.needs) else stage.needs)
+
+
+def upstream(ctx: Context, name: str) -> list[str]:
+  """Every stage ``name`` depends on, directly or through others, in pipeline order."""
+  by_name = {s.name: s for s in STAGES}
+  seen: set[str] = set()
+  todo = list(stage_needs(ctx, by_name[name])) if name in by_name else []
+  while todo:
+    n = todo.pop()
+    if n in by_name and n not in seen:
+      seen.add(n)
+      todo += stage_needs(ctx, by_name[n])
+  return [s.name for s in STAGES if s.name in seen]
+
+
+def _earlier(ctx: Context, stage: Stage, state: Mapping[str, Any]) -> list[Any]:
+  """What a config-less stage depends on: the stages upstream of it, whether selected this time or not,
+  as recorded (fingerprint and finish time), so that `--stages report` alone still reruns the report
+  after an earlier stage ran in another invocation."""
+  return [(n, state["stages"].get(n, {}).get("fingerprint"), state["stages"].get(n, {}).get("finished"))
+          for n in upstream(ctx, stage.name)]
+
+
+def _finished_record(rec: Mapping[str, Any], stage: Stage, fp: str, commit: str, started: str, seconds: float,
+                     result: Any, head: str, log: Callable[[str], None]) -> dict[str, Any]:
+  """The pipeline.json record of a stage that just finished (``rec``: its record before this run)."""
+  record = {"status": "done", "fingerprint": fp, "commit": commit, "started": started, "finished": _now(),
+            "seconds": seconds, "result": result}
+  if stage.config is not None and rec.get("status") == "done" and _same_json(rec.get("result"), result):
+    # The same result as the finished run before (e.g. a training stage rerun after a config field was
+    # added, which found its checkpoint complete and only evaluated again): that run stays the record
+    # of how the result was made (commit, wall time); the rerun is noted beside it. "finished" is the
+    # rerun's, so the stages after it still rerun. Config-less stages (evaluation, report) rerun
+    # because their inputs changed and rewrite their outputs with the current code, and a result as
+    # thin as the report's path says nothing about that, so their rerun is always the record.
+    record.update(commit=rec.get("commit"), started=rec.get("started"), seconds=rec.get("seconds"),
+                  rerun={"commit": commit, "seconds": seconds})
+    log(f"{head}: same result as its run at {str(rec.get('commit'))[:12]}, whose commit and time stay recorded")
+  return record
+
+
+def default_jobs(preset: str) -> int:
+  """Stages run at once by default: 2 at ``small``, the CPU preset (XLA's CPU programs leave part of the
+  second core idle, so two stages side by side get 1.24x the throughput of one); 1 at ``tiny``, whose
+  stages are mostly compilation, which two processes cannot share (its pipeline took 6:10 with 2 jobs
+  against 3:58 with 1), and at the accelerator presets, where one stage has the whole device."""
+  return 2 if preset == "small" else 1
+
+
 def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Sequence[str] | None = None,
-        log: Callable[[str], None] | None = None, mesh: str = "") -> dict[str, Any]:
+        log: Callable[[str], None] | None = None, mesh: str = "", jobs: int = 1) -> dict[str, Any]:
   """Run (or resume) the pipeline in ``workdir``; returns the final ``summary.json`` content.
 
   Args:
@@ -388,6 +536,9 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
     log: where the progress lines go (default: stderr, through tqdm so bars are not broken).
     mesh: the training stages' device mesh (``--mesh data=4,fsdp=2``; the mesh is not part of any
       stage's config, so a run may resume on another mesh).
+    jobs: 1 runs the stages one after another in this process; more runs up to that many at once, each
+      in a process of its own (``python -m dynvla_jax.stages.pipeline_stage``) whose output goes to
+      ``workdir/logs/<stage>.log``, a stage starting as soon as the stages it ``needs`` have finished.
   """
   if preset not in PRESETS:
     raise ValueError(f"--preset: expected one of {PRESETS}, got {preset!r}")
@@ -395,6 +546,8 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
     unknown = sorted(set(stages) - set(STAGE_NAMES))
     if unknown:
       raise ValueError(f"--stages: unknown {unknown}; expected names from {STAGE_NAMES}")
+  if not isinstance(jobs, int) or jobs < 1:
+    raise ValueError(f"--jobs: expected a whole number >= 1, got {jobs!r}")
   if log is None:
     from tqdm import tqdm
 
@@ -415,52 +568,258 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
   state.setdefault("stages", {})
   selected = [s for s in STAGES if stages is None or s.name in stages]
   t_start = time.perf_counter()
-  ran_now: dict[str, float] = {}
-  order = [s.name for s in STAGES]
-  for i, stage in enumerate(selected):
-    rec = state["stages"].get(stage.name, {})
-    # What a config-less stage depends on: every stage before it in the pipeline, whether selected
-    # this time or not, as recorded (fingerprint and finish time), so that `--stages report` alone
-    # still reruns the report after an earlier stage ran in another invocation.
-    earlier = [(n, state["stages"].get(n, {}).get("fingerprint"), state["stages"].get(n, {}).get("finished"))
-               for n in order[:order.index(stage.name)]]
-    fp = _fingerprint(ctx, stage, earlier)
-    head = f"[{preset} {i + 1}/{len(selected)}] {stage.name}"
-    if _is_current(rec, fp, ctx, stage):
-      log(f"{head}: done ({_fmt(rec.get('seconds', 0))}), skipped")
-      continue
-    todo = [stage.name] + [s.name for s in selected[i + 1:] if _will_rerun(ctx, s, state)]
-    left = estimate_remaining(preset, todo, ran_now)
-    eta = f" | about {_fmt(left)} left" if left is not None else ""
-    log(f"{head}: {stage.title} | elapsed {_fmt(time.perf_counter() - t_start)}{eta}")
-    state["stages"][stage.name] = {"status": "running", "fingerprint": fp, "commit": state["commit"],
-                                   "started": _now()}
-    _write_state(workdir, state)
-    t0 = time.perf_counter()
-    result = stage.run(ctx)
-    seconds = time.perf_counter() - t0
-    ran_now[stage.name] = seconds
-    record = {"status": "done", "fingerprint": fp, "commit": state["commit"],
-              "started": state["stages"][stage.name]["started"], "finished": _now(), "seconds": seconds,
-              "result": result}
-    if stage.config is not None and rec.get("status") == "done" and _same_json(rec.get("result"), result):
-      # The same result as the finished run before (e.g. a training stage rerun after a config field was
-      # added, which found its checkpoint complete and only evaluated again): that run stays the record
-      # of how the result was made (commit, wall time); the rerun is noted beside it. "finished" is the
-      # rerun's, so the stages after it still rerun. Config-less stages (evaluation, report) rerun
-      # because their inputs changed and rewrite their outputs with the current code, and a result as
-      # thin as the report's path says nothing about that, so their rerun is always the record.
-      record.update(commit=rec.get("commit"), started=rec.get("started"), seconds=rec.get("seconds"),
-                    rerun={"commit": state["commit"], "seconds": seconds})
-      log(f"{head}: same result as its run at {str(rec.get('commit'))[:12]}, whose commit and time stay recorded")
-    state["stages"][stage.name] = record
-    _write_state(workdir, state)
-    log(f"{head}: finished in {_fmt(seconds)}")
+  if jobs > 1:
+    _run_parallel(ctx, selected, state, jobs, log, list(overrides))
+  else:
+    _run_sequential(ctx, selected, state, log)
   total = time.perf_counter() - t_start
   log(f"[{preset}] pipeline finished in {_fmt(total)} (this invocation); report: "
       f"{os.path.join(workdir, 'report.md')}")
   path = os.path.join(workdir, "summary.json")
   return json.load(open(path)) if os.path.exists(path) else {}
+
+
+def _run_sequential(ctx: Context, selected: Sequence[Stage], state: dict[str, Any],
+                    log: Callable[[str], None]) -> None:
+  t_start = time.perf_counter()
+  ran_now: dict[str, float] = {}
+  for i, stage in enumerate(selected):
+    rec = state["stages"].get(stage.name, {})
+    fp = _fingerprint(ctx, stage, _earlier(ctx, stage, state))
+    head = f"[{ctx.preset} {i + 1}/{len(selected)}] {stage.name}"
+    if _is_current(rec, fp, ctx, stage):
+      log(f"{head}: done ({_fmt(rec.get('seconds', 0))}), skipped")
+      continue
+    todo = [stage.name] + [s.name for s in selected[i + 1:] if _will_rerun(ctx, s, state)]
+    left = estimate_remaining(ctx.preset, todo, ran_now)
+    eta = f" | about {_fmt(left)} left" if left is not None else ""
+    log(f"{head}: {stage.title} | elapsed {_fmt(time.perf_counter() - t_start)}{eta}")
+    started = _now()
+    state["stages"][stage.name] = {"status": "running", "fingerprint": fp, "commit": state["commit"],
+                                   "started": started}
+    _write_state(ctx.workdir, state)
+    t0 = time.perf_counter()
+    result = stage.run(ctx)
+    seconds = time.perf_counter() - t0
+    ran_now[stage.name] = seconds
+    state["stages"][stage.name] = _finished_record(rec, stage, fp, state["commit"], started, seconds, result,
+                                                   head, log)
+    _write_state(ctx.workdir, state)
+    log(f"{head}: finished in {_fmt(seconds)}")
+
+
+# The parallel runner ----------------------------------------------------------------------------------
+LOG_DIR = "logs"
+# A tqdm bar as a stage's process writes it: "desc:  42%|####      | 420/1000 [...".
+_BAR = re.compile(r"(?:(?P<desc>[^\r\n|]*?):\s*)?\d+%\|[^|]*\|\s*(?P<n>\d+)/(?P<total>\d+)\b")
+
+
+def stage_command(ctx: Context, stage: str, result: str, overrides: Sequence[str]) -> list[str]:
+  """The command that runs one stage in a process of its own and writes its result to ``result``."""
+  cmd = [sys.executable, "-m", "dynvla_jax.stages.pipeline_stage", "--preset", ctx.preset, "--workdir",
+         ctx.workdir, "--stage", stage, "--result", result]
+  if ctx.mesh:
+    cmd += ["--mesh", ctx.mesh]
+  return cmd + ["--", *overrides]
+
+
+def read_progress(log_path: str, tail: int = 4096) -> tuple[str, int, int] | None:
+  """(description, n, total) of the last progress bar in a stage's log, or None before the first."""
+  try:
+    with open(log_path, "rb") as f:
+      f.seek(0, os.SEEK_END)
+      f.seek(max(f.tell() - tail, 0))
+      text = f.read().decode("utf-8", "replace")
+  except OSError:
+    return None
+  for piece in reversed(re.split(r"[\r\n]", text)):
+    m = _BAR.search(piece)
+    if m:
+      return (m.group("desc") or "").strip(), int(m.group("n")), int(m.group("total"))
+  return None
+
+
+def log_tail(path: str, lines: int = 20) -> str:
+  """The last lines of a log (progress-bar redraws dropped)."""
+  try:
+    with open(path, "rb") as f:
+      f.seek(0, os.SEEK_END)
+      f.seek(max(f.tell() - 64 * 1024, 0))
+      text = f.read().decode("utf-8", "replace")
+  except OSError:
+    return ""
+  kept = [ln.split("\r")[-1] for ln in text.split("\n")]
+  return "\n".join([ln for ln in kept if ln.strip()][-lines:])
+
+
+@dataclasses.dataclass
+class _Child:
+  stage: Stage
+  proc: subprocess.Popen
+  fingerprint: str
+  previous: dict[str, Any]  # its pipeline.json record before this run
+  started: str
+  t0: float
+  log_path: str
+  result_path: str
+  lane: int = 0  # its progress bar's line
+  solo: float = 0.0  # solo-equivalent seconds so far (for the estimate)
+  bar: Any = None
+
+
+def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any], jobs: int,
+                  log: Callable[[str], None], overrides: Sequence[str]) -> None:
+  """Run the ready stages ``jobs`` at a time, each in its own process; this process owns pipeline.json."""
+  by_name = {s.name: s for s in selected}
+  needs = {s.name: [d for d in stage_needs(ctx, s) if d in by_name] for s in selected}
+  table = EXPECTED_SECONDS.get(ctx.preset, {})
+  priority = critical_paths(table, needs)
+  waiting = [s.name for s in selected]
+  finished: set[str] = set()
+  running: dict[str, _Child] = {}
+  failed: list[tuple[str, int, str]] = []
+  solo_done: dict[str, float] = {}
+  os.makedirs(ctx.path(LOG_DIR), exist_ok=True)
+  t_start, last_tick, last_line = time.perf_counter(), time.perf_counter(), time.perf_counter()
+  show_bars = sys.stderr.isatty()
+  count = f"{len(selected)}"
+  env = dict(os.environ)
+  # One process's default would take most of an accelerator's memory and leave none for the other.
+  env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+  def head(name: str) -> str:
+    return f"[{ctx.preset} {[s.name for s in selected].index(name) + 1}/{count}] {name}"
+
+  def eta() -> str:
+    todo = [n for n in waiting if _will_rerun(ctx, by_name[n], state)] + list(running)
+    left = estimate_remaining(ctx.preset, todo, solo_done, needs=needs, jobs=jobs,
+                              started={n: c.solo for n, c in running.items()})
+    return f" | about {_fmt(left)} left" if left is not None else ""
+
+  def launch(stage: Stage, fp: str) -> None:
+    log_path = ctx.path(LOG_DIR, f"{stage.name}.log")
+    result_path = ctx.path(LOG_DIR, f"{stage.name}.result.json")
+    if os.path.exists(result_path):
+      os.remove(result_path)
+    started = _now()
+    previous = state["stages"].get(stage.name, {})
+    state["stages"][stage.name] = {"status": "running", "fingerprint": fp, "commit": state["commit"],
+                                   "started": started, "log": os.path.relpath(log_path, ctx.workdir)}
+    _write_state(ctx.workdir, state)
+    with open(log_path, "ab") as f:
+      f.write(f"\n=== {stage.name} started {started} (commit {state['commit']}) ===\n".encode())
+      proc = subprocess.Popen(stage_command(ctx, stage.name, result_path, overrides), stdout=f,
+                              stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL)
+    lane = min(set(range(jobs)) - {c.lane for c in running.values()})
+    child = _Child(stage, proc, fp, previous, started, time.perf_counter(), log_path, result_path, lane)
+    if show_bars:
+      from tqdm import tqdm
+      child.bar = tqdm(total=1, desc=stage.name, position=lane, leave=False, dynamic_ncols=True,
+                       file=sys.stderr)
+    running[stage.name] = child
+    shown = os.path.relpath(log_path)
+    log(f"{head(stage.name)}: {stage.title} | elapsed {_fmt(time.perf_counter() - t_start)}{eta()} | "
+        f"log {log_path if shown.startswith('..') else shown}")
+
+  def start_ready() -> None:
+    progressed = True
+    while progressed and not failed:
+      progressed = False
+      ready = [n for n in waiting if all(d in finished for d in needs[n])]
+      for name in sorted(ready, key=lambda n: -priority.get(n, 0.0)):
+        stage = by_name[name]
+        rec = state["stages"].get(name, {})
+        fp = _fingerprint(ctx, stage, _earlier(ctx, stage, state))
+        if _is_current(rec, fp, ctx, stage):
+          log(f"{head(name)}: done ({_fmt(rec.get('seconds', 0))}), skipped")
+          waiting.remove(name)
+          finished.add(name)
+          progressed = True  # what needs it may be ready now
+          continue
+        if len(running) >= jobs:
+          break
+        waiting.remove(name)
+        launch(stage, fp)
+
+  def reap(child: _Child, rc: int) -> None:
+    name = child.stage.name
+    seconds = time.perf_counter() - child.t0
+    if child.bar is not None:
+      child.bar.close()
+    del running[name]
+    result = None
+    if rc == 0 and os.path.exists(child.result_path):
+      with open(child.result_path) as f:
+        result = json.load(f)
+    if result is None:
+      state["stages"][name] = {**state["stages"][name], "status": "failed", "exit_code": rc}
+      _write_state(ctx.workdir, state)
+      failed.append((name, rc, child.log_path))
+      log(f"{head(name)}: failed (exit code {rc}) after {_fmt(seconds)}; its log: {child.log_path}")
+      return
+    state["stages"][name] = _finished_record(child.previous, child.stage, child.fingerprint, state["commit"],
+                                             child.started, seconds, result, head(name), log)
+    _write_state(ctx.workdir, state)
+    finished.add(name)
+    solo_done[name] = child.solo
+    log(f"{head(name)}: finished in {_fmt(seconds)}")
+
+  try:
+    start_ready()
+    while running:
+      time.sleep(0.5)
+      now = time.perf_counter()
+      rate = stage_rate(len(running))
+      for child in list(running.values()):
+        child.solo += (now - last_tick) * rate
+        rc = child.proc.poll()
+        if rc is not None:
+          reap(child, rc)
+        elif child.bar is not None:
+          progress = read_progress(child.log_path)
+          if progress is not None:
+            desc, n, total = progress
+            if child.bar.total != total:
+              child.bar.reset(total=total)
+            shown = child.stage.name if desc in ("", child.stage.name) else f"{child.stage.name} {desc}"
+            child.bar.set_description(shown, refresh=False)
+            child.bar.n = n
+            child.bar.refresh()
+      last_tick = now
+      start_ready()
+      if not show_bars and running and now - last_line >= 60:
+        parts = []
+        for name, child in running.items():
+          progress = read_progress(child.log_path)
+          what = ""
+          if progress is not None:
+            desc = "" if progress[0] == name else f" {progress[0]}"  # the training bar is named after the run
+            what = f"{desc} {progress[1]}/{progress[2]}"
+          parts.append(f"{name}{what} ({_fmt(now - child.t0)})")
+        log(f"[{ctx.preset}] running: {', '.join(parts)} | elapsed {_fmt(now - t_start)}{eta()}")
+        last_line = now
+  except BaseException:
+    # Interrupted (Ctrl-C reaches the stages too) or broken: let every stage stop, so its last
+    # checkpoint is whole; the next run resumes from there.
+    for child in running.values():
+      if child.proc.poll() is None:
+        child.proc.send_signal(signal.SIGINT)
+    deadline = time.perf_counter() + 60
+    for child in running.values():
+      try:
+        child.proc.wait(timeout=max(deadline - time.perf_counter(), 1))
+      except subprocess.TimeoutExpired:
+        child.proc.kill()
+      if child.bar is not None:
+        child.bar.close()
+    raise
+  if failed:
+    name, rc, path = failed[0]
+    raise RuntimeError(f"pipeline stage {name} failed (exit code {rc}); the end of its log {path}:\n"
+                       f"{log_tail(path)}")
+  not_run = [n for n in waiting]
+  if not_run:  # only a failure stops the runner early, and that raised above
+    raise RuntimeError(f"pipeline: stages {not_run} could not start; their needs {[needs[n] for n in not_run]}")
 
 
 def _now() -> str:

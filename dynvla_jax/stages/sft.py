@@ -37,6 +37,7 @@ import numpy as np
 from flax import struct
 from tqdm import tqdm
 
+from dynvla_jax import files
 from dynvla_jax.actions import fast
 from dynvla_jax.actions import fast_jax
 from dynvla_jax.metrics import baselines
@@ -444,9 +445,10 @@ def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None,
               "family": np.asarray(samples.family, np.int32),
               "dynamics": _cot_tokens(cfg, samples, tok, tok_params, images)}
     os.makedirs(cache_dir, exist_ok=True)
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)  # atomic: an interrupted build leaves no half file under the final name
+    # Atomic, with a temporary file of this process: an interrupted build leaves no half file under the
+    # final name, and two runs building the same split at once (the pipeline's parallel stages) do not
+    # write into one file.
+    files.atomic_write(path, lambda f: np.savez(f, **arrays))
   ids, lengths = fast_tok.encode_batch(arrays["trajectory"].astype(np.float64))
   return SFTData(**arrays, actions=ids, num_actions=lengths)
 
