@@ -384,6 +384,30 @@ def load_sft(sft_dir: str) -> tuple[planner_lib.Planner, dict[str, Any], sft.SFT
   return planner, assets, config_lib.from_dict(sft.SFTConfig, assets["stage_config"])
 
 
+def sft_evaluation(sft_dir: str, sft_cfg: sft.SFTConfig, eval_cfg: sft.SFTEvalConfig,
+                   num_test: int) -> dict[str, Any] | None:
+  """The SFT run's own test-split scores from its summary.json, when they are what RFT would compute for
+  its starting policy (the same evaluation settings but the latency count, the same number of test
+  samples; greedy decoding is deterministic); None otherwise."""
+  path = os.path.join(sft_dir, "summary.json")
+  if not os.path.exists(path) or eval_cfg.temperature > 0:
+    return None
+  same = lambda e: dataclasses.replace(e, latency_samples=0)  # noqa: E731
+  if same(sft_cfg.eval) != same(eval_cfg):
+    return None
+  with open(path) as f:
+    summary = json.load(f)
+  if summary.get("count") != num_test or not all(k in summary for k in ("overall", "per_family", "validity",
+                                                                         "format_validity")):
+    return None
+  # Written by the run that trained the checkpoint RFT starts from (not one interrupted since, mid-way
+  # through more steps).
+  _, step = checkpoints.load_assets(sft_dir)
+  if summary.get("training", {}).get("steps") != step:
+    return None
+  return summary
+
+
 OUTPUTS = ("summary.json", "fast")
 
 
@@ -431,6 +455,7 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
     fast_tok.save(os.path.join(workdir, "fast"))
   sft_cfg = dataclasses.replace(sft_cfg, data=dataclasses.replace(
       sft_cfg.data, world_cache_dir=config.data.world_cache_dir or sft_cfg.data.world_cache_dir))
+  own_data = ds is None  # the SFT run's own data source: its evaluation may be reused (sft_evaluation)
   ds = ds or sft.world_dataset(sft_cfg)
   n_train = config.data.num_train or sft_cfg.data.num_train or sft_cfg.world_config().num_train
   contexts = Contexts.from_samples(sft.load_samples(ds, "train", n_train))
@@ -471,10 +496,12 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
                          sft_cfg.data.cache_dir or os.path.join(sft_dir, "data"), test_samples, ds)
   summary = {"method": f"rft_{sft_cfg.cot}", "cot": sft_cfg.cot, "horizon": sft_cfg.k,
              **sft.evaluate(planner, test_samples, test, config.eval)}
-  base = dataclasses.replace(base, decode=config.eval.decode_config(), fallback=config.eval.fallback,
-                             relaxed_fast=config.eval.relaxed_fast)
-  before = sft.evaluate(base, test_samples, test, dataclasses.replace(config.eval, latency_samples=0),
-                        other=False)
+  before = sft_evaluation(sft_dir, sft_cfg, config.eval, n_test) if own_data else None
+  if before is None:
+    base = dataclasses.replace(base, decode=config.eval.decode_config(), fallback=config.eval.fallback,
+                               relaxed_fast=config.eval.relaxed_fast)
+    before = sft.evaluate(base, test_samples, test, dataclasses.replace(config.eval, latency_samples=0),
+                          other=False)
   summary["sft"] = {"overall": before["overall"], "per_family": before["per_family"],
                     "validity": before["validity"], "format_validity": before["format_validity"]}
   summary["pdms_gain"] = summary["overall"]["pdms"] - before["overall"]["pdms"]

@@ -141,6 +141,11 @@ def test_stage_trains_evaluates_resumes_and_checks_its_input(tmp_path, sft_dir, 
   s1 = rft.main(cfg, wd, ds=ds)
   assert s1["training"]["num_traces"] == 1 and s1["method"] == "rft_none"
   assert s1["count"] == 8 and "sft" in s1 and np.isfinite(s1["overall"]["pdms"])
+  # The starting policy scored here (this data source is passed in, so it is scored afresh) is what the
+  # SFT run's own summary holds, which RFT on the SFT run's own data reuses (rft.sft_evaluation).
+  own = json.load(open(os.path.join(sft_dir, "summary.json")))
+  assert s1["sft"]["overall"] == pytest.approx(own["overall"], rel=1e-6)
+  assert s1["sft"]["validity"] == own["validity"]
   assert {"reward/format", "grpo/kl"} <= set(s1["rollouts"]) and s1["rollouts"]["grpo/kl"] >= 0
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   for k in ("reward/mean", "reward/pdms", "reward/format", "grpo/kl", "grpo/clip_fraction",
@@ -155,6 +160,30 @@ def test_stage_trains_evaluates_resumes_and_checks_its_input(tmp_path, sft_dir, 
     rft.main(rft.get_config("tiny", **RFT, sft_dir=wd), str(tmp_path / "bad"), ds=ds)
   with pytest.raises(ValueError, match="needs a finished SFT workdir"):
     rft.main(rft.get_config("tiny", **RFT), str(tmp_path / "bad2"), ds=ds)
+
+
+def test_the_sft_runs_own_scores_are_reused_only_when_they_are_what_rft_would_compute(sft_dir):
+  _, _, sft_cfg = rft.load_sft(sft_dir)
+  own = json.load(open(os.path.join(sft_dir, "summary.json")))
+  eval_cfg = rft.get_config("tiny", **RFT, sft_dir=sft_dir).eval
+  assert rft.sft_evaluation(sft_dir, sft_cfg, eval_cfg, 8) == own
+  timed = dataclasses.replace(eval_cfg, latency_samples=5)  # the latency count changes no score
+  assert rft.sft_evaluation(sft_dir, sft_cfg, timed, 8) == own
+  assert rft.sft_evaluation(sft_dir, sft_cfg, eval_cfg, 16) is None  # other test samples
+  for other in (dataclasses.replace(eval_cfg, constrained=True), dataclasses.replace(eval_cfg, temperature=0.7),
+                dataclasses.replace(eval_cfg, fallback="brake")):
+    assert rft.sft_evaluation(sft_dir, sft_cfg, other, 8) is None
+  # A summary written at another step than the latest checkpoint's (a run resumed for more steps and
+  # interrupted): not this checkpoint's scores.
+  stale = {**own, "training": {**own["training"], "steps": 1}}
+  path = os.path.join(sft_dir, "summary.json")
+  try:
+    with open(path, "w") as f:
+      json.dump(stale, f)
+    assert rft.sft_evaluation(sft_dir, sft_cfg, eval_cfg, 8) is None
+  finally:
+    with open(path, "w") as f:
+      json.dump(own, f, indent=2)
 
 
 def test_resume_refuses_an_sft_run_retrained_in_place():
