@@ -1,6 +1,8 @@
 """The whole method in one command: world -> tokenizer -> FAST -> dynamics tokens -> SFT -> RFT -> report.
 
-``run(preset, workdir)`` runs the stages below in order, each in its own directory under ``workdir``:
+``run(preset, workdir)`` runs the stages below, each in its own directory under ``workdir``: one after
+another in this process (``jobs=1``), or up to ``jobs`` at once, each in a process of its own, a stage
+starting as soon as the stages it ``needs`` have finished (``--jobs 2``, the default at ``small``):
 
     world/          preview of the test split (contact sheet, statistics); fills the shared scene cache
     tokenizer/      stage 1, the Dynamics Tokenizer (figures: reconstructions, transfer, active codes)
@@ -83,6 +85,9 @@ class Stage:
   # on the config); None: every stage before it. The parallel runner starts a stage once these have
   # finished, and a config-less stage's fingerprint follows them (and what they need in turn).
   needs: tuple[str, ...] | Callable[["Context"], tuple[str, ...]] | None = None
+  # The parallel runner starts it only when no other stage runs, and starts nothing beside it: for a stage
+  # whose programs leave no CPU to share (the tokenizer, see EXCLUSIVE_NOTE).
+  exclusive: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,6 +275,14 @@ def _ablation_digests(workdir: str) -> dict[str, str]:
   return out
 
 
+# Why the tokenizer runs alone (the `make run` of 4298e51, 2026-12-21, 2 jobs): beside it, the no-CoT
+# SFT ran at 0.6 of its speed alone and the tokenizer at 0.53 (1.2 / 2.28 steps/s), and FAST, which
+# generates the train split, took 2:41 against 0:53 alone. In its 24:42 the tokenizer phase did about
+# 25 minutes of one-stage work: nothing gained. Two SFT runs side by side keep 0.62 each, and RFT
+# (batch-1-like decoding) 0.73-0.83 beside another stage, so the other stages pair later instead.
+EXCLUSIVE_NOTE = "the tokenizer's step is memory-bound: a stage beside it gains nothing"
+
+
 def _sft_none_needs(ctx: Context) -> tuple[str, ...]:
   """The no-CoT run reads the FAST ids, and the tokenizer's encoder only with ``encoder_init``."""
   return ("fast", "tokens") if sft_config(ctx, "none").data.tokenizer_dir else ("fast",)
@@ -279,9 +292,11 @@ STAGES: tuple[Stage, ...] = (
     Stage("world", "world preview", _world, lambda c: world_config(c), outputs=("world/summary.json",),
           needs=()),
     Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config,
-          outputs=("tokenizer/summary.json",), needs=("world",)),
+          outputs=("tokenizer/summary.json",), needs=("world",), exclusive=True),
+    # It generates the train split into the shared scene cache itself (the world stage fills the test
+    # split's), so it runs beside the world stage.
     Stage("fast", "FAST action tokenizer fit", fit_fast, lambda c: sft_config(c, "dynamics").fast,
-          outputs=(f"fast/{fast.META_FILE}",), needs=("world",)),
+          outputs=(f"fast/{fast.META_FILE}",), needs=()),
     Stage("tokens", "dynamics-token caching", _tokens,
           lambda c: [sft_config(c, "none").data, sft_config(c, "dynamics").data, tokenizer_config(c)],
           needs=("tokenizer", "fast")),
@@ -736,8 +751,10 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
           finished.add(name)
           progressed = True  # what needs it may be ready now
           continue
-        if len(running) >= jobs:
+        if len(running) >= jobs or any(c.stage.exclusive for c in running.values()):
           break
+        if stage.exclusive and running:
+          break  # it starts once the running stages end, and nothing of lower priority starts before it
         waiting.remove(name)
         launch(stage, fp)
 
@@ -757,8 +774,9 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
       failed.append((name, rc, child.log_path))
       log(f"{head(name)}: failed (exit code {rc}) after {_fmt(seconds)}; its log: {child.log_path}")
       return
-    state["stages"][name] = _finished_record(child.previous, child.stage, child.fingerprint, state["commit"],
-                                             child.started, seconds, result, head(name), log)
+    state["stages"][name] = {**_finished_record(child.previous, child.stage, child.fingerprint, state["commit"],
+                                                child.started, seconds, result, head(name), log),
+                             "log": os.path.relpath(child.log_path, ctx.workdir)}
     _write_state(ctx.workdir, state)
     finished.add(name)
     solo_done[name] = child.solo
