@@ -293,10 +293,11 @@ STAGES: tuple[Stage, ...] = (
           needs=()),
     Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config,
           outputs=("tokenizer/summary.json",), needs=("world",), exclusive=True),
-    # It generates the train split into the shared scene cache itself (the world stage fills the test
-    # split's), so it runs beside the world stage.
+    # It generates the train split into the shared scene cache itself, and could run beside the world
+    # stage, but the world generator leaves nothing to share: side by side they took 1:48 and 2:42 (the
+    # 98f7026 `make run`) against 0:50 and 0:53 one after the other.
     Stage("fast", "FAST action tokenizer fit", fit_fast, lambda c: sft_config(c, "dynamics").fast,
-          outputs=(f"fast/{fast.META_FILE}",), needs=()),
+          outputs=(f"fast/{fast.META_FILE}",), needs=("world",)),
     Stage("tokens", "dynamics-token caching", _tokens,
           lambda c: [sft_config(c, "none").data, sft_config(c, "dynamics").data, tokenizer_config(c)],
           needs=("tokenizer", "fast")),
@@ -413,18 +414,23 @@ def stage_rate(k: int) -> float:
 
 
 def simulate(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]], jobs: int,
-             priority: Mapping[str, float] | None = None) -> float:
+             priority: Mapping[str, float] | None = None, exclusive: Sequence[str] = (),
+             running: Sequence[str] = ()) -> float:
   """Wall seconds to run stages of these (solo) durations with at most ``jobs`` at once, each starting
-  when its ``needs`` among them finished, the ready ones by descending ``priority``, at ``stage_rate``."""
+  when its ``needs`` among them finished, the ready ones by descending ``priority``, at ``stage_rate``,
+  an ``exclusive`` one with nothing beside it, as the parallel runner does; ``running``: already started."""
   left = {n: max(float(t), 0.0) for n, t in seconds.items()}
   prio = priority or {}
   done: set[str] = set()
-  running: list[str] = []
+  running = [n for n in running if n in left]
   clock = 0.0
   while left:
     ready = [n for n in left if n not in running and all(d in done or d not in left for d in needs.get(n, ()))]
     ready.sort(key=lambda n: -prio.get(n, 0.0))
-    running += ready[:max(jobs - len(running), 0)]
+    for n in ready:
+      if len(running) >= jobs or any(r in exclusive for r in running) or (n in exclusive and running):
+        break
+      running.append(n)
     if not running:  # unsatisfiable needs (a cycle): count the rest as sequential
       return clock + sum(left.values())
     rate = stage_rate(len(running))
@@ -462,7 +468,8 @@ def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, 
              for s in todo}
   if jobs <= 1 or needs is None:
     return sum(seconds.values())
-  return simulate(seconds, needs, jobs, critical_paths(table, needs))
+  return simulate(seconds, needs, jobs, critical_paths(table, needs),
+                  exclusive=[s.name for s in STAGES if s.exclusive], running=list(started))
 
 
 def critical_paths(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]]) -> dict[str, float]:

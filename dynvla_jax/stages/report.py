@@ -12,6 +12,7 @@ Nothing here is edited by hand: every number is read from the stage summaries of
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import shutil
@@ -120,6 +121,23 @@ def study_finding(study: Mapping[str, Any], default: str = "sft_dynamics") -> st
           f"the measured order differs from the paper's.")
 
 
+def stage_span(state: Mapping[str, Any]) -> float | None:
+  """Seconds from the first finished stage's start to the last one's finish (the pipeline's wall clock
+  when its stages ran in one invocation; with stages side by side it is less than their sum)."""
+  times = []
+  for rec in state.get("stages", {}).values():
+    if rec.get("status") == "done" and rec.get("started") and rec.get("finished"):
+      try:
+        start = datetime.datetime.fromisoformat(str(rec["started"]))
+        end = datetime.datetime.fromisoformat(str(rec["finished"]))
+      except ValueError:  # not a timestamp (e.g. a hand-edited record)
+        continue
+      times.append((start, end))
+  if not times:
+    return None
+  return (max(e for _, e in times) - min(s for s, _ in times)).total_seconds()
+
+
 def write(workdir: str, state: Mapping[str, Any]) -> str:
   """Write ``workdir/report.md`` and ``workdir/summary.json`` from the finished stages; returns the path."""
   from dynvla_jax.stages import evaluate
@@ -204,7 +222,7 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
       finding = study_finding(st)
       if finding:
         lines += [f"- {finding}", ""]
-  lines += ["## Stages", "", "| stage | wall time | commit | config |", "|---|---:|---|---|"]
+  lines += ["## Stages", "", "| stage | started (UTC) | wall time | commit | config |", "|---|---|---:|---|---|"]
   total = 0.0
   for name, rec in state.get("stages", {}).items():
     if rec.get("status") != "done":
@@ -212,9 +230,15 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
     total += rec.get("seconds", 0.0)
     cfg = os.path.join(name, "config.json")
     cfg_cell = f"[{cfg}]({cfg})" if os.path.exists(os.path.join(workdir, cfg)) else "-"
-    lines.append(f"| {name} | {_fmt_seconds(rec.get('seconds'))} | `{str(rec.get('commit', ''))[:12]}` | "
-                 f"{cfg_cell} |")
-  lines += [f"| **total** | {_fmt_seconds(total)} | | |", ""]
+    started = str(rec.get("started", "")).replace("+00:00", "").replace("T", " ")
+    lines.append(f"| {name} | {started} | {_fmt_seconds(rec.get('seconds'))} | "
+                 f"`{str(rec.get('commit', ''))[:12]}` | {cfg_cell} |")
+  span = stage_span(state)
+  lines += [f"| **sum of the stages' wall times** | | {_fmt_seconds(total)} | | |"]
+  if span is not None:
+    lines += [f"| **first start to last finish** (stages run side by side with `--jobs 2`) | | "
+              f"{_fmt_seconds(span)} | | |"]
+  lines += [""]
   if state.get("overrides"):
     lines += ["Overrides: " + " ".join(f"`{o}`" for o in state["overrides"]), ""]
   if figs["world"]:
@@ -230,7 +254,7 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
              "findings": order_findings(by_method),
              "tokenizer": {k: tok[k] for k in ("image", "bev", "codes") if k in tok},
              "stage_seconds": {k: v.get("seconds") for k, v in state.get("stages", {}).items()},
-             "total_seconds": total, "figures": {k: v for k, v in figs.items() if v}}
+             "total_seconds": total, "span_seconds": span, "figures": {k: v for k, v in figs.items() if v}}
   if closed and closed.get("rows"):
     summary["closed_loop"] = {name: {k: r[k] for k in ("driving_score", "success_rate", "abilities") if k in r}
                               for name, r in closed["rows"].items()}

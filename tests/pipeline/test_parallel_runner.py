@@ -161,6 +161,10 @@ def test_the_schedule_model_of_the_estimate():
   # Two independent stages of 10 s: side by side at the two-stage rate, or one after the other.
   assert pipeline.simulate({"a": 10, "b": 10}, {}, jobs=2) == pytest.approx(10 / rate2)
   assert pipeline.simulate({"a": 10, "b": 10}, {}, jobs=1) == pytest.approx(20)
+  # An exclusive stage runs alone; a stage already running keeps its place before higher priorities.
+  assert pipeline.simulate({"a": 10, "b": 10}, {}, jobs=2, exclusive=["a"]) == pytest.approx(20)
+  assert pipeline.simulate({"a": 10, "b": 10}, {}, jobs=2, priority={"a": 9}, exclusive=["a"],
+                           running=["b"]) == pytest.approx(20)
   # A chain runs one stage at a time whatever the jobs.
   assert pipeline.simulate({"a": 10, "b": 5}, {"b": ["a"]}, jobs=2) == pytest.approx(15)
   # a (10 s) and b (4 s) together until b ends, then a alone; c after b starts as soon as b ends.

@@ -175,18 +175,26 @@ def test_report_from_stage_outputs(tmp_path):
   (wd / "evaluation").mkdir()
   (wd / "evaluation" / "summary.json").write_text(json.dumps({"rows": rows}))
   state = {"preset": "small", "commit": "abc123", "stages": {
-      "tokenizer": {"status": "done", "seconds": 464.0, "commit": "abc123"},
-      "sft_none": {"status": "running"}}}
+      "tokenizer": {"status": "done", "seconds": 464.0, "commit": "abc123",
+                    "started": "2026-12-21T10:00:00+00:00", "finished": "2026-12-21T10:07:44+00:00"},
+      # Beside the tokenizer (the parallel runner): the span is less than the sum of the stage times.
+      "sft_none": {"status": "done", "seconds": 300.0, "commit": "abc123",
+                   "started": "2026-12-21T10:05:00+00:00", "finished": "2026-12-21T10:10:00+00:00"},
+      "rft_none": {"status": "running"}}}
   path = report.write(str(wd), state)
   text = open(path).read()
   assert "| SFT w/o CoT " in text and "| DynVLA (Dynamics CoT + RFT) |" in text
   assert "| yes | yes | yes | 90.0 | 95.0 | 85.0 | 100.0 | 70.0 | 78.1 |" in text  # training-stage table
   assert "highest PDMS of the trained rows (78.1)" in text
-  assert "| tokenizer | 7:44 |" in text and "sft_none |" not in text.split("## Stages")[1]
+  stages = text.split("## Stages")[1]
+  assert "| tokenizer | 2026-12-21 10:00:00 | 7:44 |" in stages and "rft_none |" not in stages
+  assert "sum of the stages' wall times** | | 12:44 |" in stages and "last finish** (stages" in stages
+  assert "| 10:00 |" in stages  # 10:00:00 to 10:10:00
   assert "15.0" in text and "Commit `abc123`" in text
   summary = json.load(open(wd / "summary.json"))
   assert summary["pdms"]["rft_dynamics"] == pytest.approx(0.781) and len(summary["pdms"]) == 7
   assert summary["stage_seconds"]["tokenizer"] == 464.0
+  assert summary["total_seconds"] == 764.0 and summary["span_seconds"] == 600.0
 
 
 def test_tables_and_scene_count_check():
