@@ -86,8 +86,11 @@ class Stage:
   # finished, and a config-less stage's fingerprint follows them (and what they need in turn).
   needs: tuple[str, ...] | Callable[["Context"], tuple[str, ...]] | None = None
   # The parallel runner starts it only when no other stage runs, and starts nothing beside it: for a stage
-  # whose programs leave no CPU to share (the tokenizer, see EXCLUSIVE_NOTE).
+  # whose programs share the cores worst (the tokenizer; measured above ``STAGES``).
   exclusive: bool = False
+  # Stages the parallel runner finishes before starting this one although it does not read them (the
+  # schedule only: neither the fingerprints nor ``upstream`` follow them).
+  after: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,12 +278,11 @@ def _ablation_digests(workdir: str) -> dict[str, str]:
   return out
 
 
-# Why the tokenizer runs alone (the `make run` of 4298e51, 2026-12-21, 2 jobs): beside it, the no-CoT
-# SFT ran at 0.6 of its speed alone and the tokenizer at 0.53 (1.2 / 2.28 steps/s), and FAST, which
-# generates the train split, took 2:41 against 0:53 alone. In its 24:42 the tokenizer phase did about
-# 25 minutes of one-stage work: nothing gained. Two SFT runs side by side keep 0.62 each, and RFT
-# (batch-1-like decoding) 0.73-0.83 beside another stage, so the other stages pair later instead.
-EXCLUSIVE_NOTE = "the tokenizer's step is memory-bound: a stage beside it gains nothing"
+# Why the tokenizer runs alone (the `make run` of 4298e51, 2026-12-21, 2 jobs, every stage paired): beside
+# it the no-CoT SFT ran at 0.6 of its speed alone and the tokenizer at 0.53 (1.2 / 2.28 steps/s), and
+# FAST, which generates the train split, took 2:41 against 0:53 alone: about 1.1x one stage's work. Two
+# SFT runs side by side keep 0.62 each (1.24x), and RFT (token-by-token decoding) 0.73-0.83 beside
+# another stage, so the policy stages pair with each other instead.
 
 
 def _sft_none_needs(ctx: Context) -> tuple[str, ...]:
@@ -291,8 +293,9 @@ def _sft_none_needs(ctx: Context) -> tuple[str, ...]:
 STAGES: tuple[Stage, ...] = (
     Stage("world", "world preview", _world, lambda c: world_config(c), outputs=("world/summary.json",),
           needs=()),
+    # After FAST, as the tokens stage after the tokenizer needs FAST and nothing runs beside the tokenizer.
     Stage("tokenizer", "Dynamics Tokenizer (stage 1)", _tokenizer, tokenizer_config,
-          outputs=("tokenizer/summary.json",), needs=("world",), exclusive=True),
+          outputs=("tokenizer/summary.json",), needs=("world",), exclusive=True, after=("fast",)),
     # It generates the train split into the shared scene cache itself, and could run beside the world
     # stage, but the world generator leaves nothing to share: side by side they took 1:48 and 2:42 (the
     # 98f7026 `make run`) against 0:50 and 0:53 one after the other.
@@ -306,8 +309,9 @@ STAGES: tuple[Stage, ...] = (
     Stage("sft_dynamics", "SFT with Dynamics CoT (stage 2)", _sft("dynamics"),
           lambda c: [sft_config(c, "dynamics"), tokenizer_config(c)], outputs=("sft_dynamics/summary.json",),
           needs=("tokens",)),
+    # After FAST, which fills the scene cache's train split: at once, both would generate it.
     Stage("ego_mlp", "ego-status MLP baseline", _ego_mlp, ego_mlp_config, outputs=("ego_mlp/summary.json",),
-          needs=("world",)),
+          needs=("world",), after=("fast",)),
     Stage("rft_none", "GRPO on SFT w/o CoT (stage 3)", _rft("none"),
           lambda c: [rft_config(c, "none"), sft_config(c, "none")], outputs=("rft_none/summary.json",),
           needs=("sft_none",)),
@@ -693,7 +697,7 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
                   log: Callable[[str], None], overrides: Sequence[str]) -> None:
   """Run the ready stages ``jobs`` at a time, each in its own process; this process owns pipeline.json."""
   by_name = {s.name: s for s in selected}
-  needs = {s.name: [d for d in stage_needs(ctx, s) if d in by_name] for s in selected}
+  needs = {s.name: [d for d in (*stage_needs(ctx, s), *s.after) if d in by_name] for s in selected}
   table = EXPECTED_SECONDS.get(ctx.preset, {})
   priority = critical_paths(table, needs)
   waiting = [s.name for s in selected]

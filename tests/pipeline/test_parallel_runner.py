@@ -125,6 +125,20 @@ def test_an_exclusive_stage_runs_with_nothing_beside_it(fake, monkeypatch):
   assert at[("start", "c")] > at[("end", "b")]  # c, ready from the start, did not start before b
 
 
+def test_after_orders_the_schedule_without_joining_the_fingerprints(fake, monkeypatch):
+  never = lambda ctx: None  # noqa: E731
+  monkeypatch.setattr(pipeline, "STAGES", (
+      pipeline.Stage("a", "first", never, lambda c: {}, needs=()),
+      pipeline.Stage("b", "after a", never, lambda c: {}, needs=(), after=("a",)),
+      pipeline.Stage("c", "reads b", never, None, needs=("b",))))
+  monkeypatch.setattr(pipeline, "STAGE_NAMES", tuple("abc"))
+  fake()
+  at = {event: i for i, event in enumerate(_order(fake.events))}
+  assert at[("start", "b")] > at[("end", "a")]
+  ctx = pipeline.Context(preset="tiny", workdir=fake.wd, overrides={})
+  assert pipeline.upstream(ctx, "c") == ["b"]  # a is no input of c's
+
+
 def test_a_config_less_stage_follows_only_what_it_needs(fake, monkeypatch):
   fake()
   first = pipeline.read_state(fake.wd)["stages"]
@@ -185,6 +199,7 @@ def test_the_schedule_model_of_the_estimate():
 def test_the_real_stages_need_what_they_read():
   ctx = pipeline.Context(preset="small", workdir="/nowhere", overrides={})
   up = {s.name: pipeline.upstream(ctx, s.name) for s in pipeline.STAGES}
+  assert up["tokenizer"] == ["world"] and "fast" in {s.name: s for s in pipeline.STAGES}["tokenizer"].after
   assert "tokenizer" not in up["sft_none"] and "tokenizer" not in up["ego_mlp"]
   assert "tokenizer" not in up["rft_none"] and "tokens" in up["sft_dynamics"]
   assert up["closed_loop"] == ["world", "tokenizer", "fast", "tokens", "sft_dynamics", "rft_dynamics"]
