@@ -636,6 +636,7 @@ def _run_sequential(ctx: Context, selected: Sequence[Stage], state: dict[str, An
 
 # The parallel runner ----------------------------------------------------------------------------------
 LOG_DIR = "logs"
+POLL_SECONDS = 0.5  # how often the parallel runner looks at its stage processes
 # A tqdm bar as a stage's process writes it: "desc:  42%|####      | 420/1000 [...".
 _BAR = re.compile(r"(?:(?P<desc>[^\r\n|]*?):\s*)?\d+%\|[^|]*\|\s*(?P<n>\d+)/(?P<total>\d+)\b")
 
@@ -796,7 +797,7 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
   try:
     start_ready()
     while running:
-      time.sleep(0.5)
+      time.sleep(POLL_SECONDS)
       now = time.perf_counter()
       rate = stage_rate(len(running))
       for child in list(running.values()):

@@ -29,7 +29,7 @@ def note(what):
     f.write(f"{what} {name}\n")
 note("start")
 for _ in tqdm(range(3), desc=name, mininterval=0):
-  time.sleep(0.05)
+  time.sleep(0.01)
 sibling = spec.get("wait_for")
 if sibling:
   deadline = time.time() + 30
@@ -61,6 +61,7 @@ def fake(tmp_path, monkeypatch):
   os.makedirs(wd)
   monkeypatch.setattr(pipeline, "STAGES", _stages())
   monkeypatch.setattr(pipeline, "STAGE_NAMES", tuple("abcde"))
+  monkeypatch.setattr(pipeline, "POLL_SECONDS", 0.02)
   monkeypatch.setattr(pipeline, "stage_command",
                       lambda ctx, stage, result, overrides: [sys.executable, "-c", _CHILD, stage, result, wd])
 
