@@ -46,6 +46,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from dynvla_jax import files
 from dynvla_jax.actions import fast
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.world import config as wconfig
@@ -207,9 +208,10 @@ def _tokens(ctx: Context) -> dict[str, Any]:
   from dynvla_jax.stages import sft
   out = {}
   for cot in ("none", "dynamics"):
-    if not sft_config(ctx, cot).data.tokenizer_dir:
+    cfg = sft_config(ctx, cot)
+    if not cfg.data.tokenizer_dir:
       continue
-    data = sft.prepare(sft_config(ctx, cot), ctx.path("cache", "sft"))
+    data = sft.prepare(cfg, ctx.path("cache", "sft"))
     out[cot] = {"train": len(data["train"]), "test": len(data["test"])}
   return out
 
@@ -343,11 +345,8 @@ def read_state(workdir: str) -> dict[str, Any]:
 
 
 def _write_state(workdir: str, state: Mapping[str, Any]) -> None:
-  path = os.path.join(workdir, STATE_FILE)
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(state, f, indent=2)
-  os.replace(tmp, path)  # atomic: an interrupted write never leaves a broken state file
+  # Atomic: an interrupted write never leaves a broken state file.
+  files.atomic_write_text(os.path.join(workdir, STATE_FILE), json.dumps(state, indent=2))
 
 
 def git_commit() -> str:
@@ -650,32 +649,35 @@ def stage_command(ctx: Context, stage: str, result: str, overrides: Sequence[str
   return cmd + ["--", *overrides]
 
 
-def read_progress(log_path: str, tail: int = 4096) -> tuple[str, int, int] | None:
-  """(description, n, total) of the last progress bar in a stage's log, or None before the first."""
+def _read_end(path: str, size: int) -> str | None:
+  """The last ``size`` bytes of a file as text, or None when it cannot be read (not written yet)."""
   try:
-    with open(log_path, "rb") as f:
+    with open(path, "rb") as f:
       f.seek(0, os.SEEK_END)
-      f.seek(max(f.tell() - tail, 0))
-      text = f.read().decode("utf-8", "replace")
+      f.seek(max(f.tell() - size, 0))
+      return f.read().decode("utf-8", "replace")
   except OSError:
     return None
-  for piece in reversed(re.split(r"[\r\n]", text)):
+
+
+def read_progress(log_path: str, tail: int = 4096) -> tuple[str, int, int] | None:
+  """(description, n, total) of the last progress bar in a stage's log, or None before the first."""
+  for piece in reversed(re.split(r"[\r\n]", _read_end(log_path, tail) or "")):
     m = _BAR.search(piece)
     if m:
       return (m.group("desc") or "").strip(), int(m.group("n")), int(m.group("total"))
   return None
 
 
+def _progress_label(stage: str, desc: str) -> str:
+  """A running stage's name with its progress bar's description (the training bar is named after the
+  run, i.e. the stage: then the name alone)."""
+  return stage if desc in ("", stage) else f"{stage} {desc}"
+
+
 def log_tail(path: str, lines: int = 20) -> str:
   """The last lines of a log (progress-bar redraws dropped)."""
-  try:
-    with open(path, "rb") as f:
-      f.seek(0, os.SEEK_END)
-      f.seek(max(f.tell() - 64 * 1024, 0))
-      text = f.read().decode("utf-8", "replace")
-  except OSError:
-    return ""
-  kept = [ln.split("\r")[-1] for ln in text.split("\n")]
+  kept = [ln.split("\r")[-1] for ln in (_read_end(path, 64 * 1024) or "").split("\n")]
   return "\n".join([ln for ln in kept if ln.strip()][-lines:])
 
 
@@ -709,13 +711,13 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
   os.makedirs(ctx.path(LOG_DIR), exist_ok=True)
   t_start, last_tick, last_line = time.perf_counter(), time.perf_counter(), time.perf_counter()
   show_bars = sys.stderr.isatty()
-  count = f"{len(selected)}"
+  position = {s.name: i + 1 for i, s in enumerate(selected)}
   env = dict(os.environ)
   # One process's default would take most of an accelerator's memory and leave none for the other.
   env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
   def head(name: str) -> str:
-    return f"[{ctx.preset} {[s.name for s in selected].index(name) + 1}/{count}] {name}"
+    return f"[{ctx.preset} {position[name]}/{len(selected)}] {name}"
 
   def eta() -> str:
     todo = [n for n in waiting if _will_rerun(ctx, by_name[n], state)] + list(running)
@@ -811,8 +813,7 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
             desc, n, total = progress
             if child.bar.total != total:
               child.bar.reset(total=total)
-            shown = child.stage.name if desc in ("", child.stage.name) else f"{child.stage.name} {desc}"
-            child.bar.set_description(shown, refresh=False)
+            child.bar.set_description(_progress_label(child.stage.name, desc), refresh=False)
             child.bar.n = n
             child.bar.refresh()
       last_tick = now
@@ -821,11 +822,8 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
         parts = []
         for name, child in running.items():
           progress = read_progress(child.log_path)
-          what = ""
-          if progress is not None:
-            desc = "" if progress[0] == name else f" {progress[0]}"  # the training bar is named after the run
-            what = f"{desc} {progress[1]}/{progress[2]}"
-          parts.append(f"{name}{what} ({_fmt(now - child.t0)})")
+          what = _progress_label(name, progress[0]) + f" {progress[1]}/{progress[2]}" if progress else name
+          parts.append(f"{what} ({_fmt(now - child.t0)})")
         log(f"[{ctx.preset}] running: {', '.join(parts)} | elapsed {_fmt(now - t_start)}{eta()}")
         last_line = now
   except BaseException:
@@ -847,9 +845,8 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
     name, rc, path = failed[0]
     raise RuntimeError(f"pipeline stage {name} failed (exit code {rc}); the end of its log {path}:\n"
                        f"{log_tail(path)}")
-  not_run = [n for n in waiting]
-  if not_run:  # only a failure stops the runner early, and that raised above
-    raise RuntimeError(f"pipeline: stages {not_run} could not start; their needs {[needs[n] for n in not_run]}")
+  if waiting:  # only a failure stops the runner early, and that raised above
+    raise RuntimeError(f"pipeline: stages {waiting} could not start; their needs {[needs[n] for n in waiting]}")
 
 
 def _now() -> str:
