@@ -2,8 +2,7 @@
 
 ``run(preset, workdir)`` runs the stages below, each in its own directory under ``workdir``: one after
 another in this process (``jobs=1``), or up to ``jobs`` at once, each in a process of its own, a stage
-starting as soon as the stages it ``needs`` have finished (``--jobs 2``, the default at ``small``; a stage
-that the schedule puts beside others for most of its run is pinned to one lane's CPUs, ``cpu_slots``):
+starting as soon as the stages it ``needs`` have finished (``--jobs 2``, the default at ``small``):
 
     world/          preview of the test split (contact sheet, statistics); fills the shared scene cache
     tokenizer/      stage 1, the Dynamics Tokenizer (figures: reconstructions, transfer, active codes)
@@ -284,9 +283,8 @@ def _ablation_digests(workdir: str) -> dict[str, str]:
 # Why the tokenizer runs alone (the `make run` of 4298e51, 2026-12-21, 2 jobs, every stage paired): beside
 # it the no-CoT SFT ran at 0.6 of its speed alone and the tokenizer at 0.53 (1.2 / 2.28 steps/s), and
 # FAST, which generates the train split, took 2:41 against 0:53 alone: about 1.1x one stage's work. Two
-# SFT runs side by side keep 0.62 each (1.24x; 0.74 each pinned to a core of their own), and RFT
-# (token-by-token decoding) 0.73-0.83 beside another stage, so the policy stages pair with each other
-# instead.
+# SFT runs side by side keep 0.62 each (1.24x), and RFT (token-by-token decoding) 0.73-0.83 beside
+# another stage, so the policy stages pair with each other instead.
 
 
 def _sft_none_needs(ctx: Context) -> tuple[str, ...]:
@@ -407,13 +405,10 @@ def _will_rerun(ctx: Context, stage: Stage, state: Mapping[str, Any]) -> bool:
                                                  _fingerprint(ctx, stage, ()), ctx, stage)
 
 
-# Measured on the 2-core CPU machine (2026-12-21, steps 100-250 of the small Dynamics-CoT SFT): 2.5
-# steps/s alone; two side by side 1.6 each (1.28x one) when both spread over both cores, 1.85 each
-# (1.48x) when each is pinned to a core of its own from its start (``cpu_slots``: XLA then sizes its
-# thread pool to one core instead of two processes' pools fighting over both), and 1.7 for one pinned
-# stage alone. k > 2 stages share that throughput. The time estimate's model; the runner pins stages
-# that share the machine.
-PARALLEL_THROUGHPUT = 1.48
+# Measured on the 2-core CPU machine: two stages side by side each run at 0.62 of their speed alone
+# (100 steps of the small no-CoT SFT: 2.05 + 2.04 steps/s against 3.31 alone), i.e. 1.24x the
+# throughput of one; k > 2 stages share that throughput. For the time estimate only.
+PARALLEL_THROUGHPUT = 1.24
 
 
 def stage_rate(k: int) -> float:
@@ -421,18 +416,16 @@ def stage_rate(k: int) -> float:
   return 1.0 if k <= 1 else PARALLEL_THROUGHPUT / k
 
 
-def schedule(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]], jobs: int,
+def simulate(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]], jobs: int,
              priority: Mapping[str, float] | None = None, exclusive: Sequence[str] = (),
-             running: Sequence[str] = ()) -> dict[str, tuple[float, float]]:
-  """{stage: (start, end)} wall seconds from now of stages of these (solo) durations with at most ``jobs``
-  at once, each starting when its ``needs`` among them finished, the ready ones by descending
-  ``priority``, at ``stage_rate``, an ``exclusive`` one with nothing beside it, as the parallel runner
-  does; ``running``: already started (they start at 0)."""
+             running: Sequence[str] = ()) -> float:
+  """Wall seconds to run stages of these (solo) durations with at most ``jobs`` at once, each starting
+  when its ``needs`` among them finished, the ready ones by descending ``priority``, at ``stage_rate``,
+  an ``exclusive`` one with nothing beside it, as the parallel runner does; ``running``: already started."""
   left = {n: max(float(t), 0.0) for n, t in seconds.items()}
   prio = priority or {}
   done: set[str] = set()
   running = [n for n in running if n in left]
-  spans = {n: (0.0, 0.0) for n in running}
   clock = 0.0
   while left:
     ready = [n for n in left if n not in running and all(d in done or d not in left for d in needs.get(n, ()))]
@@ -441,12 +434,8 @@ def schedule(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]], j
       if len(running) >= jobs or any(r in exclusive for r in running) or (n in exclusive and running):
         break
       running.append(n)
-      spans[n] = (clock, clock)
     if not running:  # unsatisfiable needs (a cycle): count the rest as sequential
-      for n, t in left.items():
-        spans[n] = (clock, clock + t)
-        clock += t
-      return spans
+      return clock + sum(left.values())
     rate = stage_rate(len(running))
     dt = min(left[n] for n in running) / rate
     clock += dt
@@ -456,27 +445,7 @@ def schedule(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]], j
         running.remove(n)
         done.add(n)
         del left[n]
-        spans[n] = (spans[n][0], clock)
-  return spans
-
-
-def simulate(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]], jobs: int,
-             priority: Mapping[str, float] | None = None, exclusive: Sequence[str] = (),
-             running: Sequence[str] = ()) -> float:
-  """Wall seconds to run these stages as ``schedule`` orders them."""
-  spans = schedule(seconds, needs, jobs, priority, exclusive, running)
-  return max((end for _, end in spans.values()), default=0.0)
-
-
-def shared_fraction(spans: Mapping[str, tuple[float, float]], name: str) -> float:
-  """The part of stage ``name``'s span in ``schedule`` that some other stage runs beside it (0 to 1)."""
-  start, end = spans[name]
-  if end <= start:
-    return 0.0
-  cuts = sorted({start, end, *(t for s, e in spans.values() for t in (s, e) if start < t < end)})
-  shared = sum(b - a for a, b in zip(cuts, cuts[1:])
-               if any(o != name and s <= a and e >= b and e > s for o, (s, e) in spans.items()))
-  return shared / (end - start)
+  return clock
 
 
 def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, float], *,
@@ -492,24 +461,18 @@ def estimate_remaining(preset: str, todo: Sequence[str], done_now: Mapping[str, 
   table = EXPECTED_SECONDS.get(preset)
   if table is None:
     return None
-  seconds = _expected_left(table, todo, done_now, started or {})
-  if jobs <= 1 or needs is None:
-    return sum(seconds.values())
-  return simulate(seconds, needs, jobs, critical_paths(table, needs),
-                  exclusive=[s.name for s in STAGES if s.exclusive], running=list(started or {}))
-
-
-def _expected_left(table: Mapping[str, float], todo: Sequence[str], done_now: Mapping[str, float],
-                   started: Mapping[str, float]) -> dict[str, float]:
-  """Solo seconds left of each stage in ``todo``: its expected time scaled by (actual / expected) of the
-  stages finished so far (``done_now``), less what a running one has had (``started``)."""
   known = [s for s in done_now if s in table]
   spent = sum(done_now[s] for s in known)
   expected = sum(table[s] for s in known)
   factor = spent / expected if spent > 0 and expected > 0 else 1.0
+  started = started or {}
   # A running stage has at least a few seconds left, however far past its expected time it is.
-  return {s: max(factor * table.get(s, 0.0) - started.get(s, 0.0), 5.0 if s in started else 0.0)
-          for s in todo}
+  seconds = {s: max(factor * table.get(s, 0.0) - started.get(s, 0.0), 5.0 if s in started else 0.0)
+             for s in todo}
+  if jobs <= 1 or needs is None:
+    return sum(seconds.values())
+  return simulate(seconds, needs, jobs, critical_paths(table, needs),
+                  exclusive=[s.name for s in STAGES if s.exclusive], running=list(started))
 
 
 def critical_paths(seconds: Mapping[str, float], needs: Mapping[str, Sequence[str]]) -> dict[str, float]:
@@ -579,8 +542,8 @@ def _finished_record(rec: Mapping[str, Any], stage: Stage, fp: str, commit: str,
 
 
 def default_jobs(preset: str) -> int:
-  """Stages run at once by default: 2 at ``small``, the CPU preset (two stages side by side, each pinned to
-  a core of its own, get 1.48x the throughput of one: ``PARALLEL_THROUGHPUT``); 1 at ``tiny``, whose
+  """Stages run at once by default: 2 at ``small``, the CPU preset (XLA's CPU programs leave part of the
+  second core idle, so two stages side by side get 1.24x the throughput of one); 1 at ``tiny``, whose
   stages are mostly compilation, which two processes cannot share (its pipeline took 6:10 with 2 jobs
   against 3:58 with 1), and at the accelerator presets, where one stage has the whole device."""
   return 2 if preset == "small" else 1
@@ -677,28 +640,13 @@ POLL_SECONDS = 0.5  # how often the parallel runner looks at its stage processes
 _BAR = re.compile(r"(?:(?P<desc>[^\r\n|]*?):\s*)?\d+%\|[^|]*\|\s*(?P<n>\d+)/(?P<total>\d+)\b")
 
 
-def stage_command(ctx: Context, stage: str, result: str, overrides: Sequence[str],
-                  cpus: Sequence[int] = ()) -> list[str]:
-  """The command that runs one stage in a process of its own and writes its result to ``result``
-  (pinned to ``cpus`` from its start when given)."""
+def stage_command(ctx: Context, stage: str, result: str, overrides: Sequence[str]) -> list[str]:
+  """The command that runs one stage in a process of its own and writes its result to ``result``."""
   cmd = [sys.executable, "-m", "dynvla_jax.stages.pipeline_stage", "--preset", ctx.preset, "--workdir",
          ctx.workdir, "--stage", stage, "--result", result]
   if ctx.mesh:
     cmd += ["--mesh", ctx.mesh]
-  if cpus:
-    cmd += ["--cpus", ",".join(str(c) for c in cpus)]
   return cmd + ["--", *overrides]
-
-
-def cpu_slots(jobs: int) -> list[tuple[int, ...]] | None:
-  """This process's CPUs split into ``jobs`` groups of adjacent ids, one per lane of the parallel runner
-  (None where the CPU affinity cannot be set or there are fewer CPUs than jobs)."""
-  if jobs < 2 or not hasattr(os, "sched_getaffinity"):
-    return None
-  cpus = sorted(os.sched_getaffinity(0))
-  if len(cpus) < jobs:
-    return None
-  return [tuple(int(c) for c in part) for part in np.array_split(np.asarray(cpus), jobs)]
 
 
 def _read_end(path: str, size: int) -> str | None:
@@ -743,8 +691,7 @@ class _Child:
   t0: float
   log_path: str
   result_path: str
-  lane: int = 0  # its progress bar's line (and its CPU slot when pinned)
-  cpus: tuple[int, ...] = ()  # the CPUs it is pinned to (empty: all of this process's)
+  lane: int = 0  # its progress bar's line
   solo: float = 0.0  # solo-equivalent seconds so far (for the estimate)
   bar: Any = None
 
@@ -765,7 +712,6 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
   t_start, last_tick, last_line = time.perf_counter(), time.perf_counter(), time.perf_counter()
   show_bars = sys.stderr.isatty()
   position = {s.name: i + 1 for i, s in enumerate(selected)}
-  slots = cpu_slots(jobs)
   env = dict(os.environ)
   # One process's default would take most of an accelerator's memory and leave none for the other.
   env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -779,18 +725,6 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
                               started={n: c.solo for n, c in running.items()})
     return f" | about {_fmt(left)} left" if left is not None else ""
 
-  def shares_machine(name: str) -> bool:
-    """Whether the stage about to start will spend most of its run beside other stages (so it is pinned
-    to a lane's CPUs): by the schedule of the expected stage times, or without them, whether another
-    stage runs or could start now."""
-    if not table:
-      return bool(running) or any(n != name and all(d in finished for d in needs[n]) for n in waiting)
-    todo = [n for n in waiting if n != name and _will_rerun(ctx, by_name[n], state)] + list(running) + [name]
-    seconds = _expected_left(table, todo, solo_done, {n: c.solo for n, c in running.items()})
-    spans = schedule(seconds, needs, jobs, priority, exclusive=[s.name for s in selected if s.exclusive],
-                     running=[*running, name])
-    return shared_fraction(spans, name) >= 0.5
-
   def launch(stage: Stage, fp: str) -> None:
     log_path = ctx.path(LOG_DIR, f"{stage.name}.log")
     result_path = ctx.path(LOG_DIR, f"{stage.name}.result.json")
@@ -800,25 +734,21 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
     previous = state["stages"].get(stage.name, {})
     state["stages"][stage.name] = {"status": "running", "fingerprint": fp, "commit": state["commit"],
                                    "started": started, "log": os.path.relpath(log_path, ctx.workdir)}
-    lane = min(set(range(jobs)) - {c.lane for c in running.values()})
-    cpus = slots[lane] if slots and not stage.exclusive and shares_machine(stage.name) else ()
-    if cpus:
-      state["stages"][stage.name]["cpus"] = list(cpus)
     _write_state(ctx.workdir, state)
     with open(log_path, "ab") as f:
       f.write(f"\n=== {stage.name} started {started} (commit {state['commit']}) ===\n".encode())
-      proc = subprocess.Popen(stage_command(ctx, stage.name, result_path, overrides, cpus), stdout=f,
+      proc = subprocess.Popen(stage_command(ctx, stage.name, result_path, overrides), stdout=f,
                               stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL)
-    child = _Child(stage, proc, fp, previous, started, time.perf_counter(), log_path, result_path, lane, cpus)
+    lane = min(set(range(jobs)) - {c.lane for c in running.values()})
+    child = _Child(stage, proc, fp, previous, started, time.perf_counter(), log_path, result_path, lane)
     if show_bars:
       from tqdm import tqdm
       child.bar = tqdm(total=1, desc=stage.name, position=lane, leave=False, dynamic_ncols=True,
                        file=sys.stderr)
     running[stage.name] = child
     shown = os.path.relpath(log_path)
-    where = f" | CPUs {','.join(map(str, cpus))}" if cpus else ""
     log(f"{head(stage.name)}: {stage.title} | elapsed {_fmt(time.perf_counter() - t_start)}{eta()} | "
-        f"log {log_path if shown.startswith('..') else shown}{where}")
+        f"log {log_path if shown.startswith('..') else shown}")
 
   def start_ready() -> None:
     progressed = True
@@ -860,8 +790,7 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
       return
     state["stages"][name] = {**_finished_record(child.previous, child.stage, child.fingerprint, state["commit"],
                                                 child.started, seconds, result, head(name), log),
-                             "log": os.path.relpath(child.log_path, ctx.workdir),
-                             **({"cpus": list(child.cpus)} if child.cpus else {})}
+                             "log": os.path.relpath(child.log_path, ctx.workdir)}
     _write_state(ctx.workdir, state)
     finished.add(name)
     solo_done[name] = child.solo
@@ -872,9 +801,9 @@ def _run_parallel(ctx: Context, selected: Sequence[Stage], state: dict[str, Any]
     while running:
       time.sleep(POLL_SECONDS)
       now = time.perf_counter()
+      rate = stage_rate(len(running))
       for child in list(running.values()):
-        # A pinned stage has its one lane's CPUs, alone or not.
-        child.solo += (now - last_tick) * stage_rate(max(len(running), jobs if child.cpus else 1))
+        child.solo += (now - last_tick) * rate
         rc = child.proc.poll()
         if rc is not None:
           reap(child, rc)

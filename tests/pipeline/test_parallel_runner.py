@@ -21,12 +21,7 @@ from dynvla_jax.stages import pipeline
 _CHILD = r"""
 import json, os, sys, time
 from tqdm import tqdm
-name, result, workdir, cpus = sys.argv[1:5]
-if cpus:  # as the real stage process does first
-  from dynvla_jax.stages import pipeline_stage
-  pipeline_stage.pin_cpus(cpus)
-with open(os.path.join(workdir, f"cpus_{name}"), "w") as f:
-  f.write(",".join(map(str, sorted(os.sched_getaffinity(0)))))
+name, result, workdir = sys.argv[1:4]
 spec = json.load(open(os.path.join(workdir, "spec.json"))).get(name, {})
 events = os.path.join(workdir, "events")
 def note(what):
@@ -68,8 +63,7 @@ def fake(tmp_path, monkeypatch):
   monkeypatch.setattr(pipeline, "STAGE_NAMES", tuple("abcde"))
   monkeypatch.setattr(pipeline, "POLL_SECONDS", 0.02)
   monkeypatch.setattr(pipeline, "stage_command",
-                      lambda ctx, stage, result, overrides, cpus=(): [sys.executable, "-c", _CHILD, stage, result,
-                                                                      wd, ",".join(map(str, cpus))])
+                      lambda ctx, stage, result, overrides: [sys.executable, "-c", _CHILD, stage, result, wd])
 
   def run(spec=None, **kw):
     with open(os.path.join(wd, "spec.json"), "w") as f:
@@ -171,37 +165,6 @@ def test_a_failing_stage_is_named_with_its_log_and_resumes_next_time(fake):
   assert all(state["stages"][n]["status"] == "done" for n in "abcde")
 
 
-@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to pin two stages apart")
-def test_stages_that_share_the_machine_get_a_core_each(fake, monkeypatch):
-  # By the expected times, a and b (10 s each) run side by side for all of theirs, c, d and e alone.
-  never = lambda ctx: None  # noqa: E731
-  monkeypatch.setattr(pipeline, "STAGES", (
-      pipeline.Stage("a", "first", never, lambda c: {}, needs=()),
-      pipeline.Stage("b", "second", never, lambda c: {}, needs=()),
-      pipeline.Stage("c", "after both", never, lambda c: {}, needs=("a", "b")),
-      pipeline.Stage("d", "after c", never, lambda c: {}, needs=("c",)),
-      pipeline.Stage("e", "last", never, None)))
-  monkeypatch.setitem(pipeline.EXPECTED_SECONDS, "tiny", {"a": 10, "b": 10, "c": 5, "d": 5, "e": 5})
-  every = sorted(os.sched_getaffinity(0))
-  state = fake({"a": {"wait_for": "b"}, "b": {"wait_for": "a"}})
-  got = {n: open(os.path.join(fake.wd, f"cpus_{n}")).read() for n in "abcde"}
-  slots = pipeline.cpu_slots(2)
-  assert sorted([got["a"], got["b"]]) == sorted(",".join(map(str, s)) for s in slots)  # one lane each
-  assert set(got["a"].split(",")).isdisjoint(got["b"].split(","))
-  assert all(got[n] == ",".join(map(str, every)) for n in "cde")  # alone: every CPU
-  assert sorted(tuple(state["stages"][n]["cpus"]) for n in "ab") == sorted(slots)
-  assert all("cpus" not in state["stages"][n] for n in "cde")
-  assert any("] a: first |" in line and "| CPUs " in line for line in fake.lines)
-
-
-def test_pinning_names_a_bad_cpu_list():
-  from dynvla_jax.stages import pipeline_stage
-  with pytest.raises(ValueError, match="expected comma-separated CPU ids"):
-    pipeline_stage.pin_cpus("zero")
-  with pytest.raises(ValueError, match=r"expected ids among this process's CPUs \["):
-    pipeline_stage.pin_cpus("4096")
-
-
 def test_jobs_must_be_a_positive_whole_number(fake):
   with pytest.raises(ValueError, match="--jobs: expected a whole number >= 1, got 0"):
     pipeline.run("tiny", fake.wd, jobs=0, log=lambda _: None)
@@ -223,14 +186,6 @@ def test_the_schedule_model_of_the_estimate():
   got = pipeline.simulate({"a": 10, "b": 4, "c": 6}, {"c": ["b"]}, jobs=2)
   t_b = 4 / rate2  # b's end; a has 10 - 4 = 6 s left, as much as c: they end together
   assert got == pytest.approx(t_b + 6 / rate2)
-  # Each stage's span in that schedule, and how much of it another stage shares.
-  spans = pipeline.schedule({"a": 10, "b": 4, "c": 6}, {"c": ["b"]}, jobs=2)
-  assert spans["a"] == pytest.approx((0, got)) and spans["b"] == pytest.approx((0, t_b))
-  assert spans["c"] == pytest.approx((t_b, got))
-  assert pipeline.shared_fraction(spans, "a") == pytest.approx(1.0)
-  alone = pipeline.schedule({"a": 10, "b": 4}, {}, jobs=2)  # b ends first, then a runs alone
-  assert pipeline.shared_fraction(alone, "a") == pytest.approx(alone["b"][1] / alone["a"][1])
-  assert pipeline.shared_fraction(pipeline.schedule({"a": 10, "b": 4}, {"b": ["a"]}, jobs=2), "a") == 0.0
   # The longest remaining chain goes first.
   paths = pipeline.critical_paths({"a": 10, "b": 4, "c": 6}, {"a": [], "b": [], "c": ["b"]})
   assert paths == {"a": 10, "b": 10, "c": 6}
