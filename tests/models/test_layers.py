@@ -26,8 +26,8 @@ def test_patchify_rejects_indivisible_sizes():
 def test_transformer_shapes_and_position_embedding():
   m = layers.Transformer(depth=2, num_heads=2, mlp_dim=32)
   x = jax.random.normal(jax.random.key(0), (3, 7, 16))
-  params = m.init(jax.random.key(1), x)
-  y = m.apply(params, x)
+  params = jax.jit(m.init)(jax.random.key(1), x)  # jitted: op by op each kernel compiles on its own
+  y = jax.jit(m.apply)(params, x)
   assert y.shape == x.shape and bool(jnp.all(jnp.isfinite(y)))
   assert set(params["params"]) == {"block0", "block1", "ln_final"}
   pe = layers.PosEmbed(7)

@@ -92,9 +92,12 @@ def test_fast_ssim_filter_equals_dm_pix_default():
   rng = np.random.default_rng(0)
   a = jnp.asarray(rng.uniform(size=(3, 24, 40, 3)), jnp.float32)
   b = jnp.clip(a + jnp.asarray(rng.normal(0, 0.1, a.shape), jnp.float32), 0, 1)
-  np.testing.assert_allclose(perceptual.ssim(a, b), dm_pix.ssim(a, b, max_val=1.0), atol=1e-6)
-  np.testing.assert_allclose(perceptual.ssim(a[0], b[0]), dm_pix.ssim(a[0], b[0], max_val=1.0), atol=1e-6)
-  g_fast = jax.grad(lambda x: perceptual.ssim_loss(x, b).sum())(a)
-  g_ref = jax.grad(lambda x: (1 - dm_pix.ssim(x, b, max_val=1.0)).sum())(a)
+  # Jitted: op by op, dm-pix's filter compiles each of its kernels on its own (48 s against about 1 s).
+  fast = jax.jit(perceptual.ssim)
+  ref = jax.jit(lambda x, y: dm_pix.ssim(x, y, max_val=1.0))
+  np.testing.assert_allclose(fast(a, b), ref(a, b), atol=1e-6)
+  np.testing.assert_allclose(fast(a[0], b[0]), ref(a[0], b[0]), atol=1e-6)
+  g_fast = jax.jit(jax.grad(lambda x: perceptual.ssim_loss(x, b).sum()))(a)
+  g_ref = jax.jit(jax.grad(lambda x: (1 - dm_pix.ssim(x, b, max_val=1.0)).sum()))(a)
   np.testing.assert_allclose(g_fast, g_ref, atol=1e-6)
-  assert float(perceptual.ssim(a, a).min()) > 0.9999  # identical images
+  assert float(fast(a, a).min()) > 0.9999  # identical images

@@ -93,14 +93,17 @@ def test_ego_motion_composes_into_the_trajectory(tiny_batch, tiny_world_cfg):
 def test_expert_stays_on_the_road_and_clear_of_agents(tiny_batch):
   """The expert's plan keeps every box corner on the drivable area and hits no agent ahead of it."""
   b = tiny_batch
+  # Jitted once for the 16 samples (op by op, every sample would rerun each kernel's dispatch).
+  on_road = jax.jit(lambda road, ego: roads.drivable(road, boxes.corners(ego)))
+  overlap = jax.jit(boxes.overlap)
   for i in range(16):
     sample = jax.tree.map(lambda x: x[i], b)
     traj = np.concatenate([np.zeros((1, 3), np.float32), sample.trajectory])
     ego = boxes.from_rear_axle(traj, EGO_LENGTH, EGO_WIDTH, EGO_REAR_AXLE_TO_CENTER)
-    assert bool(np.all(roads.drivable(sample.scene.road, boxes.corners(ego)))), wconfig.FAMILIES[i % 8]
+    assert bool(np.all(on_road(sample.scene.road, ego))), wconfig.FAMILIES[i % 8]
     steps = np.arange(0, 41, 5)
     agents = sample.scene.agent_box[steps]
-    hit = np.asarray(boxes.overlap(ego[:, None], agents)) & sample.scene.agent_valid[steps]
+    hit = np.asarray(overlap(ego[:, None], agents)) & sample.scene.agent_valid[steps]
     # NAVSIM's rule: an object more than 150 degrees off the ego's heading is behind (not at fault).
     rel = agents[..., :2] - traj[:, None, :2]
     angle = np.abs(np.angle(np.exp(1j * (np.arctan2(rel[..., 1], rel[..., 0]) - traj[:, None, 2]))))

@@ -1,5 +1,6 @@
 import hypothesis
 from hypothesis import strategies as st
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -71,11 +72,11 @@ def test_box_overlap():
 
 
 def test_route_turn_displacement_matches_effective_radius():
-  r = route_lib.build(jnp.array([0.0, 0.0, 0.0]), jnp.float32(30.0), jnp.float32(0.0), jnp.float32(-1.0),
-                      jnp.float32(12.0))
+  r = jax.jit(route_lib.build)(jnp.array([0.0, 0.0, 0.0]), jnp.float32(30.0), jnp.float32(0.0),
+                               jnp.float32(-1.0), jnp.float32(12.0))
   end = int(np.ceil(30.0 + 12.0 / route_lib.TURN_SHAPE)) + 1
   np.testing.assert_allclose(r[end, 0], 42.0, atol=0.05)
   np.testing.assert_allclose(r[end, 2], -np.pi / 2, atol=1e-3)
-  u, d, _ = route_lib.project(r, jnp.array([[20.0, 1.5], [42.0 + 1.0, -30.0]]))
+  u, d, _ = jax.jit(route_lib.project)(r, jnp.array([[20.0, 1.5], [42.0 + 1.0, -30.0]]))
   np.testing.assert_allclose(u[0], 20.0, atol=1e-3)
   np.testing.assert_allclose(d, [1.5, 1.0], atol=0.05)  # heading south, east is to the left
