@@ -7,6 +7,6 @@ Success Rate and per-ability success; ``table_markdown(summary)`` formats the pa
 """
 
 from dynvla_jax.closed_loop.config import PRESETS, ClosedLoopConfig, get_config
-from dynvla_jax.closed_loop.runner import BASELINES, run, table_markdown
+from dynvla_jax.closed_loop.runner import BASELINES, merge, run, table_markdown
 
-__all__ = ["BASELINES", "PRESETS", "ClosedLoopConfig", "get_config", "run", "table_markdown"]
+__all__ = ["BASELINES", "PRESETS", "ClosedLoopConfig", "get_config", "merge", "run", "table_markdown"]

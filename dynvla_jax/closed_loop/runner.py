@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dynvla_jax import files
 from dynvla_jax.closed_loop import animation
 from dynvla_jax.closed_loop import sim
 from dynvla_jax.closed_loop.config import ClosedLoopConfig, get_config
@@ -391,13 +392,51 @@ def run(cfg: ClosedLoopConfig | str = "small", workdir: str | None = None, polic
              "policy": policy if isinstance(policy, (str, type(None))) else type(policy).__name__, "seconds": {"init": t_init, **{n: r["seconds"] for n, r in rows.items()},
                                            "total": time.perf_counter() - t0}}
   if workdir:
-    tmp = os.path.join(workdir, "summary.json.tmp")
-    with open(tmp, "w") as f:
-      json.dump(summary, f, indent=2, default=list)
-    os.replace(tmp, os.path.join(workdir, "summary.json"))
-    with open(os.path.join(workdir, "table.md"), "w") as f:
-      f.write(table_markdown(summary) + "\n")
+    _write(summary, workdir)
   return summary
+
+
+def _write(summary: dict, workdir: str) -> None:
+  """summary.json (whole or not at all) and table.md of a run's summary into ``workdir``."""
+  os.makedirs(workdir, exist_ok=True)
+  files.atomic_write_text(os.path.join(workdir, "summary.json"), json.dumps(summary, indent=2, default=list))
+  files.atomic_write_text(os.path.join(workdir, "table.md"), table_markdown(summary) + "\n")
+
+
+def merge(summaries: list[dict], workdir: str | None = None) -> dict:
+  """One summary (and table) of several ``run`` summaries on the same routes, e.g. the baselines driven
+  by one process and a policy by another: their rows in order; written to ``workdir`` when given.
+
+  Raises:
+    ValueError: the runs drove different routes (another config or route count), or share a row name.
+  """
+  if not summaries:
+    raise ValueError("merge: expected at least one closed-loop summary")
+  # As summary.json holds them (tuples become lists), so a summary read back from a file merges with one
+  # just returned by ``run``.
+  summaries = [json.loads(json.dumps(s, default=list)) for s in summaries]
+  first = summaries[0]
+  rows, methods, seconds = {}, {}, {"init": 0.0, "total": 0.0}
+  for i, s in enumerate(summaries):
+    for key in ("config", "num_routes"):
+      if s[key] != first[key]:
+        differ = sorted(k for k in set(s[key]) | set(first[key]) if s[key].get(k) != first[key].get(k)) \
+            if isinstance(s[key], dict) else [key]
+        raise ValueError(f"merge: summary {i} drove other routes than summary 0 ({key} differs: {differ}); "
+                         "expected runs of one closed-loop config")
+    clash = sorted(set(rows) & set(s["rows"]))
+    if clash:
+      raise ValueError(f"merge: row {clash[0]!r} is in two summaries; expected each row once")
+    rows.update(s["rows"])
+    methods.update(s["methods"])
+    for k, v in s["seconds"].items():
+      seconds[k] = seconds.get(k, 0.0) + v
+  policies = [s["policy"] for s in summaries if s.get("policy") is not None]
+  merged = {"rows": rows, "methods": methods, "num_routes": first["num_routes"], "config": first["config"],
+            "policy": policies[0] if policies else None, "seconds": seconds}
+  if workdir:
+    _write(merged, workdir)
+  return merged
 
 
 def table_markdown(summary: dict) -> str:

@@ -12,7 +12,8 @@ starting as soon as the stages it ``needs`` have finished (``--jobs 2``, the def
     ego_mlp/        the NAVSIM ego-status MLP baseline
     rft_none/       GRPO on sft_none                          rft_dynamics/   GRPO on sft_dynamics (DynVLA)
     evaluation/     every trained row and the baselines on the test split (table.md, figures)
-    closed_loop/    Bench2Drive-style closed loop: DynVLA, the expert and constant velocity on held-out routes
+    closed_loop/    Bench2Drive-style closed loop on held-out routes: the expert and constant velocity
+                    (baselines/, a stage of their own, needing nothing trained), DynVLA (policy/), one table
     report.md       the paper's tables for this run, with figures/ beside it; summary.json
 
 State lives in ``workdir/pipeline.json``: a finished stage is skipped on a rerun (unless its config
@@ -59,11 +60,14 @@ GROUPS: tuple[str, ...] = ("tokenizer", "sft", "sft_none", "sft_dynamics", "ego_
 # Measured wall time of each stage alone on the 2-core CPU machine (seconds), for the time estimate.
 EXPECTED_SECONDS: dict[str, dict[str, float]] = {
     "tiny": {"world": 10, "tokenizer": 25, "fast": 3, "tokens": 5, "sft_none": 25, "sft_dynamics": 30,
-             "ego_mlp": 10, "rft_none": 25, "rft_dynamics": 30, "evaluation": 25, "closed_loop": 75,
+             "ego_mlp": 10, "rft_none": 25, "rft_dynamics": 30, "evaluation": 25, "closed_loop_baselines": 30,
+             "closed_loop": 45,
              "report": 5},
-    # The 8a33de9 `make run`, one stage at a time.
+    # The 8a33de9 `make run`, one stage at a time; the closed loop split as its rows took in the 86ef2cb
+    # `make run` (routes built 30 s, expert 51 s, constant velocity 1 s, DynVLA 164 s, GIFs).
     "small": {"world": 64, "tokenizer": 781, "fast": 53, "tokens": 75, "sft_none": 477, "sft_dynamics": 578,
-              "ego_mlp": 39, "rft_none": 278, "rft_dynamics": 377, "evaluation": 19, "closed_loop": 243,
+              "ego_mlp": 39, "rft_none": 278, "rft_dynamics": 377, "evaluation": 19,
+              "closed_loop_baselines": 92, "closed_loop": 191,
               "report": 10},
 }
 
@@ -252,14 +256,32 @@ def _evaluation(ctx: Context) -> dict[str, Any]:
   return {"pdms": summary["pdms"]}
 
 
+def closed_loop_config(ctx: Context):
+  from dynvla_jax import closed_loop
+  return closed_loop.get_config(ctx.preset)
+
+
+def _scores(summary: Mapping[str, Any]) -> dict[str, Any]:
+  return {name: {"driving_score": r["driving_score"], "success_rate": r["success_rate"]}
+          for name, r in summary["rows"].items()}
+
+
+def _closed_loop_baselines(ctx: Context) -> dict[str, Any]:
+  """The closed loop's rows that need nothing trained: the expert and constant velocity."""
+  from dynvla_jax import closed_loop
+  return _scores(closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", "baselines")))
+
+
 def _closed_loop(ctx: Context) -> dict[str, Any]:
-  """Bench2Drive-style closed loop: DynVLA (Dynamics CoT + RFT) beside the expert and constant velocity."""
+  """Bench2Drive-style closed loop: DynVLA (Dynamics CoT + RFT) on the same routes as the baselines,
+  one table of the three in ``closed_loop/``."""
   from dynvla_jax import closed_loop
   from dynvla_jax.stages import evaluate
-  s = closed_loop.run(closed_loop.get_config(ctx.preset), ctx.path("closed_loop"), policy=ctx.path("rft_dynamics"),
-                      policy_name=evaluate.row_name("rft_dynamics"))
-  return {name: {"driving_score": r["driving_score"], "success_rate": r["success_rate"]}
-          for name, r in s["rows"].items()}
+  policy = closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", "policy"), methods=(),
+                           policy=ctx.path("rft_dynamics"), policy_name=evaluate.row_name("rft_dynamics"))
+  with open(ctx.path("closed_loop", "baselines", "summary.json")) as f:
+    baselines = json.load(f)
+  return _scores(closed_loop.merge([baselines, policy], ctx.path("closed_loop")))
 
 
 def _report(ctx: Context) -> dict[str, Any]:
@@ -322,9 +344,13 @@ STAGES: tuple[Stage, ...] = (
           outputs=("rft_dynamics/summary.json",), needs=("sft_dynamics",)),
     Stage("evaluation", "evaluation on the test split", _evaluation, None, outputs=("evaluation/summary.json",),
           needs=POLICY_RUNS + ("ego_mlp",)),
-    # It drives DynVLA only (the expert and constant velocity need nothing trained).
+    # The expert and constant velocity need nothing trained: they drive in a lane the policy stages leave
+    # free (after FAST, so not beside the world stage, which shares the cores worst), and the closed loop
+    # after DynVLA's RFT drives DynVLA alone.
+    Stage("closed_loop_baselines", "closed loop: expert and constant velocity", _closed_loop_baselines,
+          closed_loop_config, outputs=("closed_loop/baselines/summary.json",), needs=(), after=("fast",)),
     Stage("closed_loop", "closed-loop driving (Bench2Drive-style)", _closed_loop, None,
-          outputs=("closed_loop/summary.json",), needs=("rft_dynamics",)),
+          outputs=("closed_loop/summary.json",), needs=("rft_dynamics", "closed_loop_baselines")),
     Stage("report", "report", _report, None, inputs=lambda c: _ablation_digests(c.workdir),
           outputs=("report.md",)),
 )

@@ -190,3 +190,27 @@ def test_command_line_baselines(tmp_path, capsys):
   assert "Expert (privileged)" in capsys.readouterr().out
   assert cli.main(["--preset", "tiny", "--workdir", workdir, "--policy", str(tmp_path / "nope"),
                    *CLI_ARGS]) == 2
+
+
+def test_rows_driven_apart_merge_into_the_table_of_one_run(cfg, tmp_path):
+  # The pipeline drives the baselines and DynVLA in two processes and merges their summaries: a row
+  # driven alone is the row driven beside the others, and the merged table is that of one run.
+  both = cl.run(cfg, None, gif=False, log=None)
+  cl.run(cfg, str(tmp_path / "cv"), methods=("constant_velocity",), gif=False, log=None)
+  with open(tmp_path / "cv" / "summary.json") as f:
+    cv = json.load(f)  # as the pipeline reads it back
+  name = "Expert (privileged)"
+  expert = {**both, "rows": {name: both["rows"][name]}, "methods": {name: "expert"}}
+  merged = cl.merge([expert, cv], str(tmp_path / "merged"))
+  assert list(merged["rows"]) == list(both["rows"]) and merged["methods"] == both["methods"]
+  drop = lambda row: {k: v for k, v in row.items() if k != "seconds"}  # noqa: E731
+  plain = json.loads(json.dumps(both, default=list))
+  assert all(drop(merged["rows"][n]) == drop(plain["rows"][n]) for n in both["rows"])
+  with open(tmp_path / "merged" / "summary.json") as f:
+    assert list(json.load(f)["rows"]) == list(both["rows"])
+  assert (tmp_path / "merged" / "table.md").read_text() == cl.table_markdown(merged) + "\n"
+  other = {**cv, "config": {**cv["config"], "duration_s": 9.0}}
+  with pytest.raises(ValueError, match=r"drove other routes than summary 0 \(config differs: \['duration_s'\]\)"):
+    cl.merge([expert, other])
+  with pytest.raises(ValueError, match=r"row 'Expert \(privileged\)' is in two summaries"):
+    cl.merge([expert, expert])
