@@ -71,6 +71,9 @@ class GRPOConfig:
   fmt_weight: float = 1.0  # lambda_fmt, weight of the format reward (paper: 1.0)
   inner_updates: int = 1  # mu: optimizer updates per batch of rollouts
   temperature: float = 1.0  # rollout sampling temperature
+  # The rollout temperature of a policy without CoT (0: ``temperature``). Such a policy samples its plan
+  # directly, not after a sampled CoT, so at one temperature its samples spread less (``for_policy``).
+  temperature_without_cot: float = 0.0
   top_k: int = 0  # rollout top-k (0 = off)
   top_p: float = 1.0  # rollout nucleus (1 = off)
   # Constrained rollouts: sample only the ids the format admits at each position (``Vocab.allowed_next``,
@@ -87,10 +90,19 @@ class GRPOConfig:
               ("fmt_weight", self.fmt_weight >= 0, "a float >= 0"),
               ("inner_updates", isinstance(self.inner_updates, int) and self.inner_updates >= 1, "an int >= 1"),
               ("temperature", 0 < self.temperature <= 10, "a float in (0, 10] (GRPO samples)"),
+              ("temperature_without_cot", 0 <= self.temperature_without_cot <= 10,
+               "a float in [0, 10] (0: temperature)"),
               ("adv_eps", self.adv_eps > 0, "a float > 0"), ("log_ratio_clip", self.log_ratio_clip > 0, "> 0"))
     for name, ok, allowed in checks:
       if not ok:
         raise ValueError(f"GRPOConfig.{name}: expected {allowed}, got {getattr(self, name)!r}")
+
+  def for_policy(self, cot_steps: int) -> "GRPOConfig":
+    """This config resolved for a policy with ``cot_steps`` CoT steps (0: none): ``temperature`` is the
+    one its rollouts use and ``temperature_without_cot`` 0 (what a run records in its config.json)."""
+    use = self.temperature_without_cot if cot_steps == 0 and self.temperature_without_cot > 0 else \
+        self.temperature
+    return dataclasses.replace(self, temperature=use, temperature_without_cot=0.0)
 
   def decode_config(self) -> decoding.DecodeConfig:
     return decoding.DecodeConfig(temperature=self.temperature, top_k=self.top_k, top_p=self.top_p,
@@ -150,7 +162,14 @@ def _small() -> RFTConfig:
   # (emergency_brake 45.1 / 37.1 / 45.3 against 37.2 / 29.1 / 39.9); without CoT 77.6 / 76.7 / 76.3
   # against 78.2 / 77.0 / 76.2 (a wash). At 200 steps the reward was still rising while the cosine
   # schedule had run out.
-  return RFTConfig(world_preset="small", grpo=GRPOConfig(group=8, temperature=1.5),
+  # Without CoT the rollouts sample at T = 2.0 (``temperature_without_cot``; 2026-12-21, the SFT run of
+  # the 86ef2cb `make run`, PDMS 78.2, RFT seeds 0 / 1 / 2): 79.3 / 79.7 / 78.8 against 75.6 / 76.8 / 76.1
+  # at 1.5 (emergency_brake 36.5 / 35.2 / 30.5 against 17.5 / 22.2 / 18.9); 2.5 gives 76.6 (seed 0).
+  # With Dynamics CoT 2.0 is worse: 76.4 against 80.0 at 1.5 (seed 0).
+  # At 1.5 it learns to brake less, the failure T = 1 shows with CoT; its plans do not follow a sampled
+  # CoT, so (presumably; the spread of its samples was not measured) it needs more temperature for a
+  # hazard group to hold braking samples.
+  return RFTConfig(world_preset="small", grpo=GRPOConfig(group=8, temperature=1.5, temperature_without_cot=2.0),
                    data=RFTDataConfig(num_train=1024),
                    optim=config_lib.OptimConfig(peak_lr=2e-5, warmup_steps=20),
                    loop=config_lib.LoopConfig(steps=400, batch_size=4, log_every=10, ckpt_every=100))
@@ -440,6 +459,7 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
   if sft_cfg.data.world_preset != config.world_preset:
     raise ValueError(f"RFTConfig.world_preset: expected the SFT run's world preset "
                      f"{sft_cfg.data.world_preset!r}, got {config.world_preset!r}")
+  config = dataclasses.replace(config, grpo=config.grpo.for_policy(sft_cfg.k))
   resumed = loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS,
                                  resumable=loop.RESUMABLE_KEYS + sft.eval_keys(config))
   sft_dir = config.data.sft_dir
@@ -512,6 +532,7 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
   summary["rollouts"] = {k: last[k] for k in (  # the last logged interval of training
       "reward/mean", "reward/pdms", "reward/format", "reward/valid", "reward/non_finite", "grpo/kl",
       "grpo/clip_fraction", "grpo/entropy", "groups/zero_advantage") if k in last}
+  summary["rollouts"]["temperature"] = config.grpo.temperature
   summary["training"] = {
       "steps": config.loop.steps, "resumed_from": result.start_step, "num_traces": result.num_traces,
       "first_step_seconds": result.first_step_seconds,

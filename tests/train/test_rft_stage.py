@@ -135,11 +135,24 @@ def test_rollout_decoding_follows_the_grpo_settings():
   assert not rft.get_config("small").grpo.decode_config().constrained
 
 
+def test_a_policy_without_cot_samples_at_its_own_temperature():
+  grpo = rft.GRPOConfig(temperature=1.5, temperature_without_cot=2.0)
+  assert grpo.for_policy(0) == rft.GRPOConfig(temperature=2.0)  # resolved: the recorded config says 2.0
+  assert grpo.for_policy(2) == rft.GRPOConfig(temperature=1.5)
+  assert rft.GRPOConfig(temperature=1.5).for_policy(0).temperature == 1.5  # 0: the common temperature
+  with pytest.raises(ValueError, match=r"GRPOConfig.temperature_without_cot: expected a float in \[0, 10\]"):
+    rft.GRPOConfig(temperature_without_cot=-1.0)
+
+
 def test_stage_trains_evaluates_resumes_and_checks_its_input(tmp_path, sft_dir, ds):
   wd = str(tmp_path / "rft")
-  cfg = rft.get_config("tiny", **RFT, **{"loop.steps": "2", "sft_dir": sft_dir})
+  own_t = {"grpo.temperature_without_cot": "1.25"}  # the SFT run has no CoT: its rollouts sample at 1.25
+  cfg = rft.get_config("tiny", **RFT, **own_t, **{"loop.steps": "2", "sft_dir": sft_dir})
   s1 = rft.main(cfg, wd, ds=ds)
   assert s1["training"]["num_traces"] == 1 and s1["method"] == "rft_none"
+  assert s1["rollouts"]["temperature"] == 1.25
+  recorded = json.load(open(os.path.join(wd, "config.json")))["grpo"]
+  assert recorded["temperature"] == 1.25 and recorded["temperature_without_cot"] == 0.0
   assert s1["count"] == 8 and "sft" in s1 and np.isfinite(s1["overall"]["pdms"])
   # The starting policy scored here (this data source is passed in, so it is scored afresh) is what the
   # SFT run's own summary holds, which RFT on the SFT run's own data reuses (rft.sft_evaluation).
@@ -153,7 +166,7 @@ def test_stage_trains_evaluates_resumes_and_checks_its_input(tmp_path, sft_dir, 
     assert k in rows[0], k
   planner, assets = sft.load(wd)
   assert assets["stage"] == "rft" and os.path.exists(os.path.join(wd, "fast", "fast_tokenizer.json"))
-  s2 = rft.main(rft.get_config("tiny", **RFT, **{"loop.steps": "4", "sft_dir": sft_dir}), wd, ds=ds)
+  s2 = rft.main(rft.get_config("tiny", **RFT, **own_t, **{"loop.steps": "4", "sft_dir": sft_dir}), wd, ds=ds)
   assert s2["training"]["resumed_from"] == 2
   json.load(open(os.path.join(wd, "summary.json")))
   with pytest.raises(ValueError, match="expected a stage 'sft' checkpoint"):
