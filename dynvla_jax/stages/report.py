@@ -18,6 +18,7 @@ import os
 import shutil
 from typing import Any, Mapping, Sequence
 
+from dynvla_jax import files
 from dynvla_jax.metrics import table
 
 FIGURES = "figures"
@@ -258,8 +259,5 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
   if closed and closed.get("rows"):
     summary["closed_loop"] = {name: {k: r[k] for k in ("driving_score", "success_rate", "abilities") if k in r}
                               for name, r in closed["rows"].items()}
-  tmp = os.path.join(workdir, "summary.json.tmp")
-  with open(tmp, "w") as f:
-    json.dump(summary, f, indent=2)
-  os.replace(tmp, os.path.join(workdir, "summary.json"))
+  files.atomic_write_text(os.path.join(workdir, "summary.json"), json.dumps(summary, indent=2))
   return path

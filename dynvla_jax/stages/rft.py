@@ -40,6 +40,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from dynvla_jax import files
 from dynvla_jax.actions import fast
 from dynvla_jax.actions import fast_jax
 from dynvla_jax.metrics import pdm
@@ -542,8 +543,5 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
       "data_seconds": t_data, "train_seconds": t_train, "train_contexts": n,
   }
   summary["training"]["total_seconds"] = time.perf_counter() - t_start
-  tmp = os.path.join(workdir, "summary.json.tmp")
-  with open(tmp, "w") as f:
-    json.dump(summary, f, indent=2)
-  os.replace(tmp, os.path.join(workdir, "summary.json"))
+  files.atomic_write_text(os.path.join(workdir, "summary.json"), json.dumps(summary, indent=2))
   return summary

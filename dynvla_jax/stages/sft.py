@@ -802,8 +802,5 @@ def main(config: SFTConfig, workdir: str, *, overwrite: bool = False,
       "mean_action_tokens": float(np.mean(ctx["train"].num_actions)),
   }
   summary["training"]["total_seconds"] = time.perf_counter() - t_start
-  tmp = os.path.join(workdir, "summary.json.tmp")
-  with open(tmp, "w") as f:
-    json.dump(summary, f, indent=2)
-  os.replace(tmp, os.path.join(workdir, "summary.json"))
+  files.atomic_write_text(os.path.join(workdir, "summary.json"), json.dumps(summary, indent=2))
   return summary
