@@ -72,8 +72,8 @@ class GRPOConfig:
   fmt_weight: float = 1.0  # lambda_fmt, weight of the format reward (paper: 1.0)
   inner_updates: int = 1  # mu: optimizer updates per batch of rollouts
   temperature: float = 1.0  # rollout sampling temperature
-  # The rollout temperature of a policy without CoT (0: ``temperature``). Such a policy samples its plan
-  # directly, not after a sampled CoT, so at one temperature its samples spread less (``for_policy``).
+  # The rollout temperature of a policy without CoT (0: ``temperature``; ``for_policy`` resolves it). Such
+  # a policy samples its plan directly, not after a sampled CoT; at `small` it needs a higher one (_small).
   temperature_without_cot: float = 0.0
   top_k: int = 0  # rollout top-k (0 = off)
   top_p: float = 1.0  # rollout nucleus (1 = off)
