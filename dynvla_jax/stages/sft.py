@@ -83,6 +83,9 @@ class SFTDataConfig:
                        f"{(self.num_train, self.num_test)}")
 
 
+COT_INPUT_SOURCES = ("uniform", "model")
+
+
 @dataclasses.dataclass(frozen=True)
 class SFTLossConfig:
   act: float = 1.0  # lambda_act: weight of the action segment's NLL (paper: 1.0)
@@ -96,6 +99,11 @@ class SFTLossConfig:
   # stay the true ones). At inference the actions follow the model's own CoT, errors included; this
   # teaches them not to trust a CoT token blindly (a cheap form of scheduled sampling). 0 = off.
   cot_input_noise: float = 0.0
+  # Where a noised CoT token comes from: "uniform" (a uniform id of its slot, above) or "model" (the
+  # model's own most likely id of that slot, read from a first, gradient-free teacher-forced pass: the
+  # errors the actions will meet at inference, as in parallel scheduled sampling, Duckworth et al. 2019).
+  # "model" costs one more forward pass per step.
+  cot_input_source: str = "uniform"
 
   def __post_init__(self):
     if self.act <= 0:
@@ -106,6 +114,9 @@ class SFTLossConfig:
     if not 0.0 <= self.cot_input_noise <= 1.0:
       raise ValueError(f"SFTLossConfig.cot_input_noise: expected a probability in [0, 1], got "
                        f"{self.cot_input_noise!r}")
+    if self.cot_input_source not in COT_INPUT_SOURCES:
+      raise ValueError(f"SFTLossConfig.cot_input_source: expected one of {COT_INPUT_SOURCES}, got "
+                       f"{self.cot_input_source!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -529,14 +540,20 @@ def ordinal_targets(vocab: vocab_lib.Vocab, sigma: float) -> np.ndarray:
 
 
 def corrupt_cot_inputs(targets: jax.Array, segments: jax.Array, low: jax.Array, high: jax.Array,
-                       rate: float, rng: jax.Array) -> jax.Array:
+                       rate: float, rng: jax.Array, logits: jax.Array | None = None) -> jax.Array:
   """Teacher-forced inputs targets[:, :-1] [B, L - 1] with each CoT token (segment 1) replaced, with
-  probability ``rate``, by a uniform id of its slot window [low, high) (``Vocab.slot_windows``, [L])."""
+  probability ``rate``, by an id of its slot window [low, high) (``Vocab.slot_windows``, [L]): a uniform
+  one, or with ``logits`` ([B, L, V], position j predicting targets[:, j]) the most likely one."""
   k_pick, k_id = jax.random.split(rng)
   pick = (segments == 1) & (jax.random.uniform(k_pick, targets.shape) < rate)
   low = jnp.asarray(low, targets.dtype)
   high = jnp.maximum(jnp.asarray(high, targets.dtype), low + 1)  # free positions: never picked
-  ids = jax.random.randint(k_id, targets.shape, low[None], high[None], dtype=targets.dtype)
+  if logits is None:
+    ids = jax.random.randint(k_id, targets.shape, low[None], high[None], dtype=targets.dtype)
+  else:
+    v = jnp.arange(logits.shape[-1], dtype=targets.dtype)
+    inside = (v >= low[:, None]) & (v < high[:, None])  # [L, V]
+    ids = jnp.argmax(jnp.where(inside[None], logits, -jnp.inf), axis=-1).astype(targets.dtype)
   return jnp.where(pick, ids, targets)[:, :-1]
 
 
@@ -580,8 +597,13 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
 
   def loss_fn(params, extra, batch: SFTBatch, rng):
     del extra
-    inputs = (corrupt_cot_inputs(batch.targets, batch.segments, *windows, noise, rng) if noise > 0
-              else None)
+    inputs = None
+    if noise > 0:
+      first = None
+      if cfg.loss.cot_input_source == "model":  # the model's own CoT under teacher forcing, no gradient
+        first = model.apply({"params": jax.lax.stop_gradient(params)}, batch.images, batch.text,
+                            batch.ego_state, batch.targets)
+      inputs = corrupt_cot_inputs(batch.targets, batch.segments, *windows, noise, rng, first)
     logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, batch.targets,
                          inputs)
     m = segment_losses(logits, batch.targets, batch.segments, soft)
@@ -720,9 +742,9 @@ def eval_keys(config: Any) -> tuple[str, ...]:
 
 
 def inert_keys(config: SFTConfig) -> tuple[str, ...]:
-  """Fields that cannot change this config's training: the CoT input noise of a run without a CoT (so a
-  finished ``--cot none`` run is reused when only that changes)."""
-  return ("loss.cot_input_noise",) if config.k == 0 else ()
+  """Fields that cannot change this config's training: the CoT input noise (and its source) of a run
+  without a CoT (so a finished ``--cot none`` run is reused when only those change)."""
+  return ("loss.cot_input_noise", "loss.cot_input_source") if config.k == 0 else ()
 
 
 def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,

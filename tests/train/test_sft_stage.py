@@ -44,12 +44,17 @@ def _cfg(steps, **kw):
   return sft.get_config("tiny", **{**SFT, "loop.steps": str(steps), **kw})
 
 
+# The CoT input noise fed from the model's own teacher-forced CoT: it runs in the jitted train step.
+NOISE = {"loss.cot_input_noise": "0.3", "loss.cot_input_source": "model"}
+
+
 def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
   wd = str(tmp_path / "sft")
-  s1 = sft.main(_cfg(2, tokenizer_dir=tok_dir, horizon="1", **{"loss.cot_input_noise": "0.3"}), wd, ds=ds)
+  s1 = sft.main(_cfg(2, tokenizer_dir=tok_dir, horizon="1", **NOISE), wd, ds=ds)
   assert s1["training"]["resumed_from"] == 0 and s1["training"]["num_traces"] == 1
   summary = json.load(open(os.path.join(wd, "summary.json")))
   assert summary["cot"] == "dynamics" and summary["horizon"] == 1 and summary["count"] == 8
+  assert json.load(open(os.path.join(wd, "config.json")))["loss"]["cot_input_source"] == "model"
   for k in ("nc", "dac", "ttc", "comfort", "ep", "pdms", "ade"):
     assert np.isfinite(summary["overall"][k]), k
   assert 0.0 <= summary["validity"] <= summary["format_validity"] <= 1.0
@@ -60,15 +65,14 @@ def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
   assert 0.0 < summary["constant_velocity"]["pdms"] <= 1.0
   assert os.path.exists(os.path.join(wd, "fast", "fast_tokenizer.json"))
   assert any(f.startswith("sft_train_32_") for f in os.listdir(os.path.join(wd, "data")))
-  s2 = sft.main(_cfg(4, tokenizer_dir=tok_dir, horizon="1", **{"loss.cot_input_noise": "0.3"}), wd,
-                ds=ds)  # more steps: resume
+  s2 = sft.main(_cfg(4, tokenizer_dir=tok_dir, horizon="1", **NOISE), wd, ds=ds)  # more steps: resume
   assert s2["training"]["resumed_from"] == 2
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   assert [r["step"] for r in rows] == [2, 4] and all(np.isfinite(r["loss/dyn"]) for r in rows)
   planner, assets = sft.load(wd)
   assert assets["stage"] == "sft" and planner.vocab.horizon == 1 and planner.vocab.max_len == 1 + 8 + 2 + 25
   with pytest.raises(ValueError, match="different config"):  # a changed horizon is not a resume
-    sft.main(_cfg(6, tokenizer_dir=tok_dir, horizon="2", **{"loss.cot_input_noise": "0.3"}), wd, ds=ds)
+    sft.main(_cfg(6, tokenizer_dir=tok_dir, horizon="2", **NOISE), wd, ds=ds)
 
 
 def test_without_cot_needs_no_tokenizer(tmp_path, ds):
@@ -152,6 +156,23 @@ def test_cot_input_noise_replaces_only_cot_tokens_within_their_slot():
   changed = np.mean(half[cot] != np.asarray(y)[:, :-1][cot])
   assert 0.2 < changed < 0.5, changed
   np.testing.assert_array_equal(half, sft.corrupt_cot_inputs(y, seg, low, high, 0.5, jax.random.key(1)))
+  # From the model: each picked CoT token becomes the most likely id *of its slot*, even where an id of
+  # another slot (or an action id) scores higher.
+  logits = np.array(jax.random.normal(jax.random.key(2), y.shape + (v.size,)))
+  logits[..., -1] = 100.0  # the last id (an action id) is the most likely everywhere
+  fed = np.asarray(sft.corrupt_cot_inputs(y, seg, low, high, 1.0, jax.random.key(0), jnp.asarray(logits)))
+  np.testing.assert_array_equal(fed[~cot], np.asarray(y)[:, :-1][~cot])
+  ids = np.arange(v.size)
+  for b, j in zip(*np.nonzero(cot)):
+    inside = (ids >= low[j]) & (ids < high[j])
+    assert fed[b, j] == ids[inside][np.argmax(logits[b, j][inside])]
+
+
+def test_cot_input_source_is_checked_and_inert_without_a_cot():
+  with pytest.raises(ValueError, match=r"cot_input_source: expected one of \('uniform', 'model'\)"):
+    _cfg(2, **{"loss.cot_input_source": "oracle"})
+  assert "loss.cot_input_source" in sft.inert_keys(_cfg(2, cot="none"))
+  assert not sft.inert_keys(_cfg(2, cot="dynamics", horizon="2"))
 
 
 def test_act_smoothing_config_errors():
