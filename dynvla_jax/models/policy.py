@@ -292,10 +292,9 @@ class Policy(nn.Module):
     given, is fed instead of targets[:, :-1] (e.g. a corrupted copy).
 
     With G = 1 prefix and targets run as one sequence under the prefix-LM mask. With G > 1 the prefix,
-    which never attends to a target, runs as its own stream, once per context (what ``prefill``
-    computes), and the target rows attend to their context's prefix keys and causally to themselves
-    through ``CachedAttention``'s cache path: the same prefix-LM, without repeating the prefix for every
-    row of a group. Either way the last layer keeps only the queries from BOS on (the BOS output is the
+    which never attends to a target, runs as its own stream, once per context (``encode_prefix``), and
+    the target rows attend to their context's prefix keys and causally to themselves
+    (``decode_targets``): the same prefix-LM, without repeating the prefix for every row of a group. Either way the last layer keeps only the queries from BOS on (the BOS output is the
     one prefix output a logit reads).
     """
     c = self.config
@@ -307,30 +306,52 @@ class Policy(nn.Module):
       inputs = targets[:, :-1]
     elif inputs.shape != (r, length - 1):
       raise ValueError(f"Policy: expected inputs of shape {(r, length - 1)} (targets[:, :-1]), got {inputs.shape}")
-    g, p, h = r // b, c.prefix_len, c.num_heads
-    symbols = self.symbol_counts(inputs) if c.symbol_position else None
-    xp = self.embed_prefix(images, text, ego_state)  # [B, P, D]
-    xt = self.embed_targets(inputs, jnp.arange(length - 1), symbols)  # [R, L - 1, D]
-    if g == 1:  # one masked sequence per context (half the program of the two streams: compiles faster)
-      x = jnp.concatenate([xp, xt], axis=1)
+    if r == b:  # one masked sequence per context (half the program of the two streams: compiles faster)
+      p = c.prefix_len
+      symbols = self.symbol_counts(inputs) if c.symbol_position else None
+      x = jnp.concatenate([self.embed_prefix(images, text, ego_state),
+                           self.embed_targets(inputs, jnp.arange(length - 1), symbols)], axis=1)
       mask = prefix_lm_mask(p, x.shape[1])[None]
       for i, blk in enumerate(self.blocks):
         x, _ = blk(x, mask, None, None, p - 1 if i == len(self.blocks) - 1 else 0)
       return self._logits(x)
-    prefix_mask = jnp.ones((1, p, p), bool)
-    target_mask = prefix_lm_mask(p, p + length - 1)[None, p:]  # [1, L - 1, P + L - 1]
+    return self.decode_targets(self.encode_prefix(images, text, ego_state), inputs)
 
-    def group_cache(a: jax.Array) -> jax.Array:  # prefix keys [B H, P, K] -> every row's cache [R H, P + L - 1, K]
-      a = jnp.repeat(a.reshape((b, h) + a.shape[1:]), g, axis=0).reshape((r * h,) + a.shape[1:])
-      return jnp.pad(a, ((0, 0), (0, length - 1), (0, 0)))
-
+  def encode_prefix(self, images: jax.Array, text: jax.Array, ego_state: jax.Array
+                    ) -> tuple[jax.Array, Cache]:
+    """The prefix stream of teacher forcing: (the BOS output [B, 1, D], each layer's prefix keys and
+    values [B H, P, K]). The prefix never attends to a target, so one pass serves any number of target
+    streams (``decode_targets``): the G rows of a GRPO group, or two passes over one row."""
+    c = self.config
+    p = c.prefix_len
+    x, mask, kvs = self.embed_prefix(images, text, ego_state), jnp.ones((1, p, p), bool), []
     for i, blk in enumerate(self.blocks):
-      last = i == len(self.blocks) - 1
-      xp_next, kv = blk(xp, prefix_mask, None, None, p - 1 if last else 0)
-      xt, _ = blk(xt, target_mask, tuple(group_cache(a) for a in kv), p, 0)
-      xp = xp_next
-    bos = jnp.repeat(xp[:, -1:], g, axis=0)  # [R, 1, D]: the BOS output predicts y_0
-    return self._logits(jnp.concatenate([bos, xt], axis=1))
+      x, kv = blk(x, mask, None, None, p - 1 if i == len(self.blocks) - 1 else 0)
+      kvs.append(kv)
+    return x, tuple(kvs)
+
+  def decode_targets(self, prefix: tuple[jax.Array, Cache], inputs: jax.Array) -> jax.Array:
+    """Teacher-forced target stream over ``encode_prefix``'s output for B contexts: inputs [R, S]
+    (y_0 .. y_{S-1}; R = B G rows, b-major) -> logits [R, S + 1, V] predicting y_0 .. y_S. The rows
+    attend to their context's prefix keys and causally to themselves (``CachedAttention``'s cache
+    path); S may be shorter than L - 1 (the first S + 1 logits of the full pass)."""
+    c = self.config
+    bos, kvs = prefix
+    b, (r, s) = bos.shape[0], inputs.shape
+    if r % b:
+      raise ValueError(f"Policy.decode_targets: expected a multiple of the {b} contexts as rows, got {r}")
+    g, p, h = r // b, c.prefix_len, c.num_heads
+    symbols = self.symbol_counts(inputs) if c.symbol_position else None
+    xt = self.embed_targets(inputs, jnp.arange(s), symbols)  # [R, S, D]
+    mask = prefix_lm_mask(p, p + s)[None, p:]  # [1, S, P + S]
+
+    def group_cache(a: jax.Array) -> jax.Array:  # prefix keys [B H, P, K] -> every row's cache [R H, P + S, K]
+      a = jnp.repeat(a.reshape((b, h) + a.shape[1:]), g, axis=0).reshape((r * h,) + a.shape[1:])
+      return jnp.pad(a, ((0, 0), (0, s), (0, 0)))
+
+    for blk, kv in zip(self.blocks, kvs):
+      xt, _ = blk(xt, mask, tuple(group_cache(a) for a in kv), p, 0)
+    return self._logits(jnp.concatenate([jnp.repeat(bos, g, axis=0), xt], axis=1))  # BOS predicts y_0
 
   # Decoding ----------------------------------------------------------------------------------------
   def prefill(self, images: jax.Array, text: jax.Array, ego_state: jax.Array) -> tuple[jax.Array, Cache]:

@@ -102,7 +102,7 @@ class SFTLossConfig:
   # Where a noised CoT token comes from: "uniform" (a uniform id of its slot, above) or "model" (the
   # model's own most likely id of that slot, read from a first, gradient-free teacher-forced pass: the
   # errors the actions will meet at inference, as in parallel scheduled sampling, Duckworth et al. 2019).
-  # "model" costs one more forward pass per step.
+  # "model" costs one more pass of the target stream up to EOD per step (the prefix runs once).
   cot_input_source: str = "uniform"
 
   def __post_init__(self):
@@ -595,17 +595,26 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
   noise = cfg.loss.cot_input_noise if cfg.k else 0.0
   windows = vocab.slot_windows()
 
+  cot_end = vocab.num_dyn_tokens + 1  # y_0 .. y_{cot_end} is BOD .. EOD: the positions noise may pick
+
+  def fed_from_model(module: policy_lib.Policy, batch: SFTBatch, rng: jax.Array) -> jax.Array:
+    """Logits with the noised CoT inputs taken from the model's own teacher-forced CoT: the prefix runs
+    once, the target stream twice (first only up to EOD, its output only through an argmax)."""
+    prefix = module.encode_prefix(batch.images, batch.text, batch.ego_state)
+    first = jax.lax.stop_gradient(module.decode_targets(prefix, batch.targets[:, :cot_end]))
+    first = jnp.pad(first, ((0, 0), (0, batch.targets.shape[1] - cot_end - 1), (0, 0)))
+    return module.decode_targets(prefix, corrupt_cot_inputs(batch.targets, batch.segments, *windows,
+                                                            noise, rng, first))
+
   def loss_fn(params, extra, batch: SFTBatch, rng):
     del extra
-    inputs = None
-    if noise > 0:
-      first = None
-      if cfg.loss.cot_input_source == "model":  # the model's own CoT under teacher forcing, no gradient
-        first = model.apply({"params": jax.lax.stop_gradient(params)}, batch.images, batch.text,
-                            batch.ego_state, batch.targets)
-      inputs = corrupt_cot_inputs(batch.targets, batch.segments, *windows, noise, rng, first)
-    logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, batch.targets,
-                         inputs)
+    if noise > 0 and cfg.loss.cot_input_source == "model":
+      logits = model.apply({"params": params}, batch, rng, method=fed_from_model)
+    else:
+      inputs = (corrupt_cot_inputs(batch.targets, batch.segments, *windows, noise, rng) if noise > 0
+                else None)
+      logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, batch.targets,
+                           inputs)
     m = segment_losses(logits, batch.targets, batch.segments, soft)
     loss = m["loss/dyn"] + cfg.loss.act * m["loss/act"] if cfg.k else cfg.loss.act * m["loss/act"]
     return loss, {"metrics": m}

@@ -112,6 +112,25 @@ def test_teacher_forcing_equals_one_masked_sequence_and_groups_share_their_prefi
     apply(params, *ctx, y[:B + 1])
 
 
+def _two_streams(model, images, text_ids, ego_state, targets, cut):
+  prefix = model.encode_prefix(images, text_ids, ego_state)
+  return model.decode_targets(prefix, targets[:, :-1]), model.decode_targets(prefix, targets[:, :cut])
+
+
+def test_one_prefix_serves_target_streams_of_any_length(setup):
+  """``encode_prefix`` then ``decode_targets`` (what SFT's model-fed CoT noise runs twice over one prefix)
+  equals the one masked sequence; a stream of S inputs gives the first S + 1 of its logits."""
+  vocab, cfg, params, obs, txt = setup
+  y = jnp.asarray(np.random.default_rng(3).integers(0, vocab.size, (B, vocab.max_len)), jnp.int32)
+  ctx = (jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state))
+  model = policy_lib.Policy(cfg)
+  ref = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=_one_masked_sequence))(params, *ctx, y)
+  full, short = jax.jit(lambda p, *a: model.apply({"params": p}, *a, 5, method=_two_streams))(params, *ctx, y)
+  assert full.shape == ref.shape and short.shape == (B, 6, vocab.size)
+  np.testing.assert_allclose(full, ref, atol=1e-5)
+  np.testing.assert_allclose(short, ref[:, :6], atol=1e-5)
+
+
 def test_logps_are_the_teacher_forced_log_probs(setup):
   vocab, cfg, params, obs, txt = setup
   gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, constrained=True), key=3)
