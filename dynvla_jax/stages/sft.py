@@ -102,7 +102,10 @@ class SFTLossConfig:
   # Where a noised CoT token comes from: "uniform" (a uniform id of its slot, above) or "model" (the
   # model's own most likely id of that slot, read from a first, gradient-free teacher-forced pass: the
   # errors the actions will meet at inference, as in parallel scheduled sampling, Duckworth et al. 2019).
-  # "model" costs one more pass of the target stream up to EOD per step (the prefix runs once).
+  # "model" costs one more pass of the target stream up to EOD per step (the prefix runs once: 5% at
+  # `small`). Measured at `small` (P = 1.0, seeds 0 / 1 / 2): PDMS 77.8 / 77.5 / 76.7 against 76.3 /
+  # 76.3 / 77.5 from the preset's uniform P = 0.5, and after RFT (seeds 1 / 2) 80.1 / 78.4 against
+  # 81.5 / 82.1: no preset uses it (README).
   cot_input_source: str = "uniform"
 
   def __post_init__(self):
