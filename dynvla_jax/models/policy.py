@@ -294,14 +294,12 @@ class Policy(nn.Module):
     With G = 1 prefix and targets run as one sequence under the prefix-LM mask. With G > 1 the prefix,
     which never attends to a target, runs as its own stream, once per context (``encode_prefix``), and
     the target rows attend to their context's prefix keys and causally to themselves
-    (``decode_targets``): the same prefix-LM, without repeating the prefix for every row of a group. Either way the last layer keeps only the queries from BOS on (the BOS output is the
-    one prefix output a logit reads).
+    (``decode_targets``): the same prefix-LM, without repeating the prefix for every row of a group.
+    Either way the last layer keeps only the queries from BOS on (the BOS output is the one prefix
+    output a logit reads).
     """
     c = self.config
     b, (r, length) = images.shape[0], targets.shape
-    if r % b:
-      raise ValueError(f"Policy: expected a multiple of the {b} contexts as target rows (G rows per "
-                       f"context, b-major), got {r}")
     if inputs is None:
       inputs = targets[:, :-1]
     elif inputs.shape != (r, length - 1):
@@ -339,7 +337,8 @@ class Policy(nn.Module):
     bos, kvs = prefix
     b, (r, s) = bos.shape[0], inputs.shape
     if r % b:
-      raise ValueError(f"Policy.decode_targets: expected a multiple of the {b} contexts as rows, got {r}")
+      raise ValueError(f"Policy: expected a multiple of the {b} contexts as target rows (G rows per "
+                       f"context, b-major), got {r}")
     g, p, h = r // b, c.prefix_len, c.num_heads
     symbols = self.symbol_counts(inputs) if c.symbol_position else None
     xt = self.embed_targets(inputs, jnp.arange(s), symbols)  # [R, S, D]
