@@ -354,16 +354,11 @@ class Policy(nn.Module):
 
   # Decoding ----------------------------------------------------------------------------------------
   def prefill(self, images: jax.Array, text: jax.Array, ego_state: jax.Array) -> tuple[jax.Array, Cache]:
-    """Run the prefix once: (logits [B, V] for y_0, cache with keys/values of positions 0 .. P-1)."""
-    c = self.config
-    x = self.embed_prefix(images, text, ego_state)
-    mask = jnp.ones((1, c.prefix_len, c.prefix_len), bool)
-    pad = ((0, 0), (0, c.max_len), (0, 0))  # [B H, T, K]: room for the targets along T
-    cache = []
-    for blk in self.blocks:
-      x, (k, v) = blk(x, mask, None, None, 0)
-      cache.append((jnp.pad(k, pad), jnp.pad(v, pad)))
-    return self._logits(x[:, -1]), tuple(cache)
+    """Run the prefix once (``encode_prefix``): (logits [B, V] for y_0, each layer's cache [B H, T, K]
+    with the keys/values of positions 0 .. P-1 and room for the targets after them)."""
+    bos, kvs = self.encode_prefix(images, text, ego_state)
+    pad = ((0, 0), (0, self.config.max_len), (0, 0))
+    return self._logits(bos[:, 0]), tuple((jnp.pad(k, pad), jnp.pad(v, pad)) for k, v in kvs)
 
   def step(self, token: jax.Array, position: jax.Array, cache: Cache, symbols: jax.Array | None = None
            ) -> tuple[jax.Array, Cache]:
