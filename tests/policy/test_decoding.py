@@ -14,6 +14,9 @@ from dynvla_jax.policy import decoding, planner as planner_lib, vocab as vocab_l
 from dynvla_jax.world import text
 
 B = 4
+# Parameters initialised in one compiled program: Flax's init run op by op compiles each of its ~190
+# kernels on its own (13 s of this file's compilation).
+_init = jax.jit(policy_lib.init, static_argnums=0)
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +29,7 @@ def setup(fast_tok):
   vocab = vocab_lib.Vocab.create(dt.TokenizerConfig(), fast_tok, len(text.WORDS), horizon=1)
   cfg = policy_lib.PolicyConfig(image_size=(32, 64), patch_size=16, text_len=text.MAX_WORDS + 1,
                                 vocab_size=vocab.size, max_len=vocab.max_len, **policy_lib.VARIANTS["mu"])
-  params = policy_lib.init(cfg, jax.random.key(0))
+  params = _init(cfg, jax.random.key(0))
   rng = np.random.default_rng(0)
   obs = planner_lib.Observation(images=rng.integers(0, 256, (B, 2, 32, 64, 3), dtype=np.uint8),
                                 instruction=rng.integers(1, len(text.WORDS), (B, text.MAX_WORDS)).astype(np.int32),
@@ -168,10 +171,10 @@ def test_group_generation_equals_a_loop_over_keys(setup):
   group = jax.jit(lambda k: decoding.generate_group(model, params, vocab, jnp.asarray(obs.images), txt,
                                                     jnp.asarray(obs.ego_state), k, conf))(keys)
   assert group.tokens.shape == (B, 3, vocab.max_len)
+  one = jax.jit(lambda k: decoding.generate(model, params, vocab, jnp.asarray(obs.images), txt,
+                                            jnp.asarray(obs.ego_state), k, conf))  # traced once, not per key
   for g in range(3):
-    one = jax.jit(lambda k: decoding.generate(model, params, vocab, jnp.asarray(obs.images), txt,
-                                              jnp.asarray(obs.ego_state), k, conf))(keys[g])
-    np.testing.assert_array_equal(np.asarray(group.tokens[:, g]), np.asarray(one.tokens))
+    np.testing.assert_array_equal(np.asarray(group.tokens[:, g]), np.asarray(one(keys[g]).tokens))
 
 
 def test_planner_checks_inputs_and_compiles_once(setup, fast_tok):
@@ -260,9 +263,10 @@ def test_symbol_position_decoding_matches_teacher_forcing(setup):
   vocab, base, _, obs, txt = setup
   cfg = dataclasses.replace(base, symbol_position=True, fast_offset=vocab.action_offset,
                             fast_symbols=vocab.action_symbols, num_symbols=vocab.num_symbols)
-  params = policy_lib.init(cfg, jax.random.key(0))
+  params = _init(cfg, jax.random.key(0))
   params["symbol_embedding"] = params["symbol_embedding"] * 50.0  # make the count matter at init
   model = policy_lib.Policy(cfg)
+  apply = _jit_apply(model)
   args = (jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state))
   conf = decoding.DecodeConfig(temperature=1.0, constrained=True)
   gen = jax.jit(lambda p, k: decoding.generate(model, p, vocab, *args, k, conf))(params, jax.random.key(3))
@@ -271,12 +275,11 @@ def test_symbol_position_decoding_matches_teacher_forcing(setup):
   assert np.asarray(vocab.symbols_per_id())[np.asarray(gen.tokens)].sum(-1).tolist() == [vocab.num_symbols] * B
   np.testing.assert_allclose(np.asarray(tf)[live], np.asarray(gen.logps)[live], atol=1e-4)
   # The count is an input: the same tokens scored as if no symbols had been emitted differ.
-  _, cache = model.apply({"params": params}, *args, method=policy_lib.Policy.prefill)
+  _, cache = apply(params, *args, method=policy_lib.Policy.prefill)
   tok = jnp.full((B,), vocab.action_offset, jnp.int32)
-  at = lambda s: model.apply({"params": params}, tok, jnp.asarray(vocab.action_start), cache, s,  # noqa: E731
-                             method=policy_lib.Policy.step)[0]
+  at = lambda s: apply(params, tok, jnp.asarray(vocab.action_start), cache, s, method=policy_lib.Policy.step)[0]  # noqa: E731
   assert float(jnp.max(jnp.abs(at(jnp.zeros(B, jnp.int32)) - at(jnp.full(B, 5, jnp.int32))))) > 1e-3
   with pytest.raises(ValueError, match="symbols"):
-    model.apply({"params": params}, tok, jnp.asarray(0), cache, method=policy_lib.Policy.step)
+    apply(params, tok, jnp.asarray(0), cache, method=policy_lib.Policy.step)
   with pytest.raises(ValueError, match="FAST tables"):
     policy_lib.init(dataclasses.replace(base, symbol_position=True), jax.random.key(0))

@@ -112,10 +112,11 @@ def test_vmapped_rollouts_equal_looped_rollouts(setup, group_rollout):
   grpo, model, roll, m = group_rollout
   keys = jax.random.split(jax.random.key(1), 3)
   tokens = np.asarray(roll["tokens"]).reshape(4, 3, -1)
+  # Compiled once (op by op, each of the three decodes compiled ~150 kernels on its own).
+  generate = jax.jit(lambda k: decoding.generate(model, planner.params, planner.vocab, batch.images, batch.text,
+                                                 batch.ego_state, k, grpo.decode_config()))
   for g in range(3):
-    one = decoding.generate(model, planner.params, planner.vocab, batch.images, batch.text, batch.ego_state,
-                            keys[g], grpo.decode_config())
-    np.testing.assert_array_equal(tokens[:, g], np.asarray(one.tokens))
+    np.testing.assert_array_equal(tokens[:, g], np.asarray(generate(keys[g]).tokens))
   assert 0.0 <= float(m["reward/format"]) <= 1.0 and float(m["reward/non_finite"]) == 0.0
 
 

@@ -220,19 +220,20 @@ def test_encoder_init_starts_the_policy_from_the_stage1_encoder(tmp_path, tok_di
   ctx = sft.prepare(cfg, str(tmp_path / "enc"), with_test=False, ds=ds)
   assert ctx["model"].frame_positions
   task = sft.make_task(cfg, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"], ctx["encoder"])
-  params, _ = task.init(jax.random.key(0), task.init_batch())
+  params, _ = jax.jit(task.init)(jax.random.key(0), task.init_batch())  # one program, not op by op
   _, tok_params = tok_stage.load(tok_dir)
   # The image tokens the policy starts from are the encoder's: E_dyn(O_{t-1}, O_t)'s input sequence.
   batch = task.batch(0)
   model = policy_lib.Policy(ctx["model"])
-  prefix = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, method="embed_prefix")
+  prefix = jax.jit(lambda p: model.apply({"params": p}, batch.images, batch.text, batch.ego_state,
+                                         method="embed_prefix"))(params)
   frames = [layers.patchify(dt.image_to_float(jnp.asarray(batch.images[:, f])), 8) for f in (0, 1)]
   x = jnp.concatenate(frames, axis=1) @ tok_params["enc_embed"]["kernel"] + tok_params["enc_embed"]["bias"]
   x = x + tok_params["enc_pos"]["pos_embedding"][None]
   np.testing.assert_allclose(prefix[:, :x.shape[1]], x, rtol=1e-5, atol=1e-5)
   np.testing.assert_array_equal(params["block0"]["mlp"]["fc1"]["kernel"],
                                 tok_params["encoder"]["block0"]["mlp"]["fc1"]["kernel"])
-  fresh = policy_lib.init(ctx["model"], jax.random.key(0))  # later blocks and the rest stay as initialised
+  fresh = jax.jit(policy_lib.init, static_argnums=0)(ctx["model"], jax.random.key(0))  # later blocks and the rest stay as initialised
   np.testing.assert_array_equal(params["block1"]["attn"]["qkv"]["kernel"], fresh["block1"]["attn"]["qkv"]["kernel"])
   np.testing.assert_array_equal(params["head"]["kernel"], fresh["head"]["kernel"])
 

@@ -8,6 +8,10 @@ from dynvla_jax.world import boxes
 from dynvla_jax.world import roads
 from dynvla_jax.world import route as route_lib
 
+# The map queries compiled whole: op by op each query compiled ~50 kernels on its own (about 20 s of this
+# file's time, most of it compilation).
+drivable, lane_id, transform = jax.jit(roads.drivable), jax.jit(roads.lane_id), jax.jit(roads.transform)
+
 
 def straight_map(lanes_fwd=2, lanes_back=1, width=3.5, length=200.0, junction=False):
   return roads.RoadMap(
@@ -33,25 +37,25 @@ def test_frenet_round_trip(kappa, s, d, heading):
 def test_drivable_and_lanes_on_a_hand_built_map():
   road = straight_map()
   pts = jnp.array([[10.0, -1.0], [10.0, -5.0], [10.0, 2.0], [10.0, -7.5], [10.0, 4.0], [-1.0, -1.0]])
-  np.testing.assert_array_equal(roads.drivable(road, pts), [True, True, True, False, False, False])
-  ids = np.asarray(roads.lane_id(road, pts))
+  np.testing.assert_array_equal(drivable(road, pts), [True, True, True, False, False, False])
+  ids = np.asarray(lane_id(road, pts))
   assert ids[0] == 0 and ids[1] == 1 and ids[2] == roads.LANE_SLOTS and (ids[3:] == roads.NO_LANE).all()
   np.testing.assert_array_equal(roads.lane_is_forward(jnp.asarray(ids[:3])), [True, True, False])
   j = straight_map(junction=True)
-  assert int(roads.lane_id(j, jnp.array([100.0, 0.0]))) == roads.JUNCTION_LANE
-  assert bool(roads.drivable(j, jnp.array([100.0, 7.5])))  # the junction plaza is drivable
+  assert int(lane_id(j, jnp.array([100.0, 0.0]))) == roads.JUNCTION_LANE
+  assert bool(drivable(j, jnp.array([100.0, 7.5])))  # the junction plaza is drivable
 
 
 def test_transform_preserves_queries():
   road = straight_map(junction=True)
   origin = jnp.array([30.0, -2.0, 0.7])
-  moved = roads.transform(road, origin)
+  moved = transform(road, origin)
   pts = jnp.array([[10.0, -1.0], [100.0, 7.5], [10.0, -7.5], [50.0, 3.0]])
   c, s = np.cos(0.7), np.sin(0.7)
   rel = np.asarray(pts) - np.array([30.0, -2.0])
   local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
-  np.testing.assert_array_equal(roads.drivable(road, pts), roads.drivable(moved, jnp.asarray(local)))
-  np.testing.assert_array_equal(roads.lane_id(road, pts), roads.lane_id(moved, jnp.asarray(local)))
+  np.testing.assert_array_equal(drivable(road, pts), drivable(moved, jnp.asarray(local)))
+  np.testing.assert_array_equal(lane_id(road, pts), lane_id(moved, jnp.asarray(local)))
 
 
 def test_polygons_cover_the_drivable_area():
