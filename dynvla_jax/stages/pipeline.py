@@ -323,9 +323,12 @@ STAGES: tuple[Stage, ...] = (
     # 98f7026 `make run`) against 0:50 and 0:53 one after the other.
     Stage("fast", "FAST action tokenizer fit", fit_fast, lambda c: sft_config(c, "dynamics").fast,
           outputs=(f"fast/{fast.META_FILE}",), needs=("world",)),
+    # Alone: it is on the critical path (the Dynamics-CoT chain waits for it), and the frozen encoder's
+    # batched forward shares the cores as badly as the tokenizer's training (the 8109d3b `make run`:
+    # 1:59 beside the no-CoT SFT, against 68 s alone), while the no-CoT chain has minutes to spare.
     Stage("tokens", "dynamics-token caching", _tokens,
           lambda c: [sft_config(c, "none").data, sft_config(c, "dynamics").data, tokenizer_config(c)],
-          needs=("tokenizer", "fast")),
+          needs=("tokenizer", "fast"), exclusive=True),
     Stage("sft_none", "SFT w/o CoT (stage 2)", _sft("none"), lambda c: sft_config(c, "none"),
           outputs=("sft_none/summary.json",), needs=_sft_none_needs),
     Stage("sft_dynamics", "SFT with Dynamics CoT (stage 2)", _sft("dynamics"),
@@ -573,6 +576,34 @@ def default_jobs(preset: str) -> int:
   return 2 if preset == "small" else 1
 
 
+COMPILATION_CACHE = os.path.join("cache", "jax")
+
+
+def use_compilation_cache(workdir: str) -> str | None:
+  """Share JAX's persistent compilation cache (``workdir/cache/jax``) between the stages, in this
+  process and the stage processes it starts; -> its directory, or None where the environment already
+  names one (``JAX_COMPILATION_CACHE_DIR``: the user's, or the test session's), which is then kept.
+
+  Several stages compile the same programs: the world generator (world preview, FAST's train split,
+  the tokenizer's val split: 21 s each at `small`, 28.5 s cold against 7.1 s from the cache), the
+  policies' decoding and the PDM scorer (each SFT run's and its RFT's evaluation). A hit returns the
+  executable a miss would build, so no result changes. Only programs that take at least a second to
+  compile are kept; a size limit turns on JAX's file lock, so two stages never read an entry still
+  being written.
+  """
+  if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    return None
+  import jax
+
+  directory = os.path.join(workdir, COMPILATION_CACHE)
+  settings = {"jax_compilation_cache_dir": directory, "jax_persistent_cache_min_compile_time_secs": 1.0,
+              "jax_compilation_cache_max_size": 8 << 30}
+  for key, value in settings.items():
+    os.environ[key.upper()] = str(value)  # the stage processes (--jobs 2) read it when JAX starts
+    jax.config.update(key, value)  # this process (--jobs 1): JAX read its environment at import
+  return directory
+
+
 def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Sequence[str] | None = None,
         log: Callable[[str], None] | None = None, mesh: str = "", jobs: int = 1) -> dict[str, Any]:
   """Run (or resume) the pipeline in ``workdir``; returns the final ``summary.json`` content.
@@ -616,6 +647,7 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
   state.update(preset=preset, commit=git_commit(), overrides=list(overrides))
   state.setdefault("stages", {})
   selected = [s for s in STAGES if stages is None or s.name in stages]
+  use_compilation_cache(workdir)
   t_start = time.perf_counter()
   if jobs > 1:
     _run_parallel(ctx, selected, state, jobs, log, list(overrides))

@@ -390,3 +390,28 @@ def test_the_shared_fast_tokenizer_is_refitted_when_its_settings_change(tmp_path
   second = pipeline.fit_fast(finer)
   assert len(fits) == 2 and second["fingerprint"] != first["fingerprint"]
   assert fast.load(os.path.join(str(tmp_path), "fast")).config.scale == 20.0
+
+
+def test_stages_share_a_compilation_cache_unless_the_environment_names_one(tmp_path, monkeypatch):
+  import jax
+
+  # The test session names its own (tests/conftest.py): the pipeline keeps it and changes nothing.
+  assert os.environ.get("JAX_COMPILATION_CACHE_DIR")
+  session = jax.config.jax_compilation_cache_dir
+  assert pipeline.use_compilation_cache(str(tmp_path)) is None
+  assert jax.config.jax_compilation_cache_dir == session
+  keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+          "jax_compilation_cache_max_size")
+  saved = {k: getattr(jax.config, k) for k in keys}
+  for k in keys:
+    monkeypatch.delenv(k.upper(), raising=False)  # monkeypatch puts the session's environment back
+  try:
+    want = str(tmp_path / "cache" / "jax")
+    assert pipeline.use_compilation_cache(str(tmp_path)) == want
+    # This process and the stage processes it starts (they inherit the environment) use the workdir's.
+    assert jax.config.jax_compilation_cache_dir == want and os.environ["JAX_COMPILATION_CACHE_DIR"] == want
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 1.0
+    assert int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]) > 0  # a size limit: JAX's file lock is on
+  finally:
+    for k, v in saved.items():
+      jax.config.update(k, v)
