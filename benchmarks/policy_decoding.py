@@ -54,7 +54,7 @@ def random_planner(preset: str, horizon: int, seed: int = 0) -> planner_lib.Plan
   tok = fast.fit(synthetic.trajectories(2048, seed=seed), cfg.fast)
   vocab = vocab_lib.Vocab.create(dt.TokenizerConfig(), tok, len(text.WORDS), horizon)
   model_cfg = dataclasses.replace(cfg.model, vocab_size=vocab.size, max_len=vocab.max_len)
-  params = policy_lib.init(model_cfg, jax.random.key(seed))
+  params = policy_lib.init_jit(model_cfg, jax.random.key(seed))
   return planner_lib.Planner(model_cfg, params, vocab, fast_jax.tables(tok),
                              decoding.DecodeConfig(constrained=True))
 

@@ -180,7 +180,7 @@ def _rft_bench(preset: str, mesh: Any, force_cpu: bool) -> StageBench:
   contexts = rft.Contexts.from_samples(_zero_scenes(cfg.world_config(), 2 * b))
   model = policy_lib.Policy(model_cfg)
   tx = optimizer.make(rcfg.optim, rcfg.loop.steps)
-  params = jax.device_get(policy_lib.init(model_cfg, jax.random.key(0)))
+  params = jax.device_get(policy_lib.init_jit(model_cfg, jax.random.key(0)))
 
   def init():
     return state_lib.init_train_state(lambda rng, p: (p, {"ref": p}), tx, jax.random.key(0), mesh,

@@ -390,5 +390,10 @@ def init(config: PolicyConfig, rng: jax.Array) -> Params:
   return Policy(config).init(rng, *dummy_inputs(config))["params"]
 
 
+# ``init`` as one compiled program (the config static), for callers outside a trace: run op by op,
+# Flax's init compiles each of the forward pass's ~190 kernels on its own.
+init_jit = jax.jit(init, static_argnums=0)
+
+
 def abstract_params(config: PolicyConfig) -> Params:
   return jax.eval_shape(lambda: init(config, jax.random.key(0)))

@@ -14,9 +14,6 @@ from dynvla_jax.policy import decoding, planner as planner_lib, vocab as vocab_l
 from dynvla_jax.world import text
 
 B = 4
-# Parameters initialised in one compiled program: Flax's init run op by op compiles each of its ~190
-# kernels on its own (13 s of this file's compilation).
-_init = jax.jit(policy_lib.init, static_argnums=0)
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +26,7 @@ def setup(fast_tok):
   vocab = vocab_lib.Vocab.create(dt.TokenizerConfig(), fast_tok, len(text.WORDS), horizon=1)
   cfg = policy_lib.PolicyConfig(image_size=(32, 64), patch_size=16, text_len=text.MAX_WORDS + 1,
                                 vocab_size=vocab.size, max_len=vocab.max_len, **policy_lib.VARIANTS["mu"])
-  params = _init(cfg, jax.random.key(0))
+  params = policy_lib.init_jit(cfg, jax.random.key(0))
   rng = np.random.default_rng(0)
   obs = planner_lib.Observation(images=rng.integers(0, 256, (B, 2, 32, 64, 3), dtype=np.uint8),
                                 instruction=rng.integers(1, len(text.WORDS), (B, text.MAX_WORDS)).astype(np.int32),
@@ -263,7 +260,7 @@ def test_symbol_position_decoding_matches_teacher_forcing(setup):
   vocab, base, _, obs, txt = setup
   cfg = dataclasses.replace(base, symbol_position=True, fast_offset=vocab.action_offset,
                             fast_symbols=vocab.action_symbols, num_symbols=vocab.num_symbols)
-  params = _init(cfg, jax.random.key(0))
+  params = policy_lib.init_jit(cfg, jax.random.key(0))
   params["symbol_embedding"] = params["symbol_embedding"] * 50.0  # make the count matter at init
   model = policy_lib.Policy(cfg)
   apply = _jit_apply(model)

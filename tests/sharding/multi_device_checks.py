@@ -230,7 +230,7 @@ def _rft_policy(model_cfg: policy_lib.PolicyConfig, vocab: vocab_lib.Vocab) -> d
   With P(BOA) = P(EOA) = 1/4 and eight FAST ids sharing the rest at every position, about one sequence
   in sixteen is [BOA, A.., EOA]; a group of G = 4 then often mixes rewards 0 and 1 (non-zero advantages).
   """
-  params = jax.device_get(jax.jit(policy_lib.init, static_argnums=0)(model_cfg, jax.random.key(0)))
+  params = jax.device_get(policy_lib.init_jit(model_cfg, jax.random.key(0)))
   bias = np.full(vocab.size, -20.0, np.float32)
   bias[[vocab_lib.BOA, vocab_lib.EOA]] = np.log(0.25)
   used = np.nonzero(np.asarray(vocab.action_symbols) > 0)[0][:8] + vocab.action_offset

@@ -233,7 +233,7 @@ def test_encoder_init_starts_the_policy_from_the_stage1_encoder(tmp_path, tok_di
   np.testing.assert_allclose(prefix[:, :x.shape[1]], x, rtol=1e-5, atol=1e-5)
   np.testing.assert_array_equal(params["block0"]["mlp"]["fc1"]["kernel"],
                                 tok_params["encoder"]["block0"]["mlp"]["fc1"]["kernel"])
-  fresh = jax.jit(policy_lib.init, static_argnums=0)(ctx["model"], jax.random.key(0))  # later blocks and the rest stay as initialised
+  fresh = policy_lib.init_jit(ctx["model"], jax.random.key(0))  # later blocks and the rest stay as initialised
   np.testing.assert_array_equal(params["block1"]["attn"]["qkv"]["kernel"], fresh["block1"]["attn"]["qkv"]["kernel"])
   np.testing.assert_array_equal(params["head"]["kernel"], fresh["head"]["kernel"])
 
