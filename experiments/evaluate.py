@@ -30,11 +30,14 @@ def main(argv=None) -> int:
   ap.add_argument("--fast-decoding", choices=("strict", "relaxed"), default=None,
                   help="FAST ids of a wrong symbol count: invalid (strict) or cut / zero-padded (relaxed, "
                        "openpi's pi0-FAST decoding); default: each policy's own eval.relaxed_fast")
+  ap.add_argument("--cot-oracle", action="store_true",
+                  help="also plan each Dynamics-CoT policy from the true dynamics tokens and from another "
+                       "scene's (does the CoT inform the actions?)")
   args = ap.parse_args(argv)
   relaxed = None if args.fast_decoding is None else args.fast_decoding == "relaxed"
   summary = evaluate.main(args.preset, args.workdir, args.policy, ego_mlp=args.ego_mlp,
                           num_test=args.num_samples, world_cache_dir=args.cache_dir,
-                          figures=not args.no_figures, relaxed_fast=relaxed)
+                          figures=not args.no_figures, relaxed_fast=relaxed, oracle=args.cot_oracle)
   print(summary["table"])
   return 0
 

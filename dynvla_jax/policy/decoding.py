@@ -81,13 +81,20 @@ def choose(logits: jax.Array, key: jax.Array, config: DecodeConfig) -> jax.Array
   return jax.random.categorical(key, logits, axis=-1).astype(jnp.int32)
 
 
-def _select(logits, position, remaining, done, key, vocab, config):
-  """The next token of every row, its model log-prob, and the updated bookkeeping."""
+def _select(logits, position, remaining, done, key, vocab, config, prefix=None):
+  """The next token of every row, its model log-prob, and the updated bookkeeping.
+
+  ``prefix`` [N, P] (optional): at positions < P the token is ``prefix[:, position]`` instead of the
+  model's choice (its log-prob is still the model's).
+  """
   logp_all = jax.nn.log_softmax(logits, axis=-1)
   masked = logits
   if config.constrained:
     masked = jnp.where(vocab.allowed_next(position, remaining), logits, NEG_INF)
   token = choose(masked, key, config)
+  if prefix is not None:
+    given = prefix[:, jnp.minimum(position, prefix.shape[1] - 1)]
+    token = jnp.where(position < prefix.shape[1], given, token)
   token = jnp.where(done, vocab_lib.PAD, token)
   logp = jnp.where(done, 0.0, jnp.take_along_axis(logp_all, token[:, None], axis=-1)[:, 0])
   symbols = jnp.asarray(vocab.symbols_per_id())[token]
@@ -97,20 +104,29 @@ def _select(logits, position, remaining, done, key, vocab, config):
 
 def decode_from_cache(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, logits: jax.Array,
                       cache: policy_lib.Cache, key: jax.Array, config: DecodeConfig,
-                      group: int | None = None) -> Generation:
+                      group: int | None = None, prefix: jax.Array | None = None) -> Generation:
   """The decode loop from prefill outputs (logits [N, V] for y_0 and the cache): traceable.
 
   ``group=None``: N = B rows drawn with ``key``. ``group=G``: N = G * B rows, group-member-major, and
   ``key`` holds G keys; member g's rows are drawn with keys[g] exactly as ``generate`` draws them
   with that key alone (the token choice is vmapped over the group), while the loop counter and the
   cache index stay scalars for every row, so the cache is updated in place.
+  ``prefix`` (int32 [N, P], ``group=None`` only): the first P tokens are these instead of the model's
+  choice, and decoding goes on from them (teacher-forced beginning, e.g. a given CoT).
   """
   n = logits.shape[0]
   length = vocab.max_len
+  if prefix is not None:
+    if group is not None:
+      raise ValueError("decode_from_cache: a prefix is for group=None decoding")
+    if prefix.ndim != 2 or prefix.shape[0] != n or not 1 <= prefix.shape[1] <= length:
+      raise ValueError(f"decode_from_cache: prefix expected int [{n}, P] with 1 <= P <= {length}, got "
+                       f"{list(prefix.shape)}")
+    prefix = prefix.astype(jnp.int32)
 
   def select(logits, i, remaining, done):
     if group is None:
-      return _select(logits, i, remaining, done, jax.random.fold_in(key, i), vocab, config)
+      return _select(logits, i, remaining, done, jax.random.fold_in(key, i), vocab, config, prefix)
     split = lambda x: x.reshape((group, n // group) + x.shape[1:])  # noqa: E731
     out = jax.vmap(lambda lg, r, d, k: _select(lg, i, r, d, jax.random.fold_in(k, i), vocab, config))(
         split(logits), split(remaining), split(done), key)
@@ -144,10 +160,14 @@ def sequence_length(tokens: jax.Array) -> jax.Array:
 
 
 def generate(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, images: jax.Array,
-             text: jax.Array, ego_state: jax.Array, key: jax.Array, config: DecodeConfig) -> Generation:
-  """KV-cache decoding for a batch of contexts -> ``Generation`` [B, L] (traceable; jit the caller)."""
+             text: jax.Array, ego_state: jax.Array, key: jax.Array, config: DecodeConfig,
+             prefix: jax.Array | None = None) -> Generation:
+  """KV-cache decoding for a batch of contexts -> ``Generation`` [B, L] (traceable; jit the caller).
+
+  ``prefix`` [B, P]: the sequences begin with these ids (see ``decode_from_cache``).
+  """
   logits, cache = model.apply({"params": params}, images, text, ego_state, method=policy_lib.Policy.prefill)
-  return decode_from_cache(model, params, vocab, logits, cache, key, config)
+  return decode_from_cache(model, params, vocab, logits, cache, key, config, prefix=prefix)
 
 
 def generate_group(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, images: jax.Array,

@@ -149,14 +149,29 @@ class Planner:
     if ego.shape != (b, c.ego_state_dim):
       raise ValueError(f"observation.ego_state: expected [{b}, {c.ego_state_dim}], got {list(ego.shape)}")
 
-  def plan(self, obs: Observation, key: jax.Array | None = None) -> Plan:
-    """Plans for a batch of observations (greedy unless ``decode.temperature`` > 0)."""
+  def plan(self, obs: Observation, key: jax.Array | None = None, prefix: Any = None) -> Plan:
+    """Plans for a batch of observations (greedy unless ``decode.temperature`` > 0).
+
+    ``prefix`` (int ids [B, P], optional): each sequence begins with these ids instead of the model's
+    choice and is decoded on from them, e.g. a given CoT (``cot_prefix``).
+    """
     self.check(obs)
     key = jax.random.key(0) if key is None else key
+    if prefix is not None:
+      prefix = np.asarray(prefix)
+      b = np.asarray(obs.images).shape[0]
+      if (prefix.ndim != 2 or prefix.shape[0] != b or not 1 <= prefix.shape[1] <= self.vocab.max_len
+          or not np.issubdtype(prefix.dtype, np.integer)):
+        raise ValueError(f"Planner.plan: prefix expected int ids [{b}, P] with 1 <= P <= {self.vocab.max_len}, "
+                         f"got {prefix.dtype} {list(prefix.shape)}")
+      if prefix.min() < 0 or prefix.max() >= self.vocab.size:
+        raise ValueError(f"Planner.plan: prefix ids expected in [0, {self.vocab.size}), got "
+                         f"[{prefix.min()}, {prefix.max()}]")
+      prefix = jnp.asarray(prefix, jnp.int32)
     out = _plan_jit(self.config, self.vocab, self.decode, self.fallback, self.relaxed_fast, self.params,
                     self.tables,
                     jnp.asarray(obs.images), jnp.asarray(obs.instruction, jnp.int32),
-                    jnp.asarray(obs.ego_state, jnp.float32), key)
+                    jnp.asarray(obs.ego_state, jnp.float32), key, prefix)
     return jax.device_get(out)
 
   def __call__(self, obs: Observation, key: jax.Array | None = None) -> np.ndarray:
@@ -174,9 +189,11 @@ class Planner:
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
-def _plan_jit(config, vocab, decode, fallback, relaxed, params, tables, images, instruction, ego_state, key):
+def _plan_jit(config, vocab, decode, fallback, relaxed, params, tables, images, instruction, ego_state, key,
+              prefix=None):
   model = policy_lib.Policy(config)
-  gen = decoding.generate(model, params, vocab, images, text_ids(vocab, instruction), ego_state, key, decode)
+  gen = decoding.generate(model, params, vocab, images, text_ids(vocab, instruction), ego_state, key, decode,
+                          prefix)
   return decode_plan(vocab, tables, gen, ego_state, fallback, relaxed)
 
 

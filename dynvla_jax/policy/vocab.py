@@ -135,6 +135,22 @@ class Vocab:
     return symbol_table(self.size, self.action_offset, self.action_symbols)
 
   # Building targets (host, numpy) -----------------------------------------------------------------------
+  def cot_prefix(self, dynamics: np.ndarray) -> np.ndarray:
+    """The dynamics segment [BOD, D_t .. D_{t+K-1}, EOD] of the given tokenizer ids [B, >= K * 8] as
+    int32 ids [B, K * 8 + 2]: a CoT to hand ``Planner.plan(..., prefix=...)``. Needs K > 0."""
+    dynamics = np.asarray(dynamics)
+    k = self.num_dyn_tokens
+    if not self.horizon:
+      raise ValueError("cot_prefix: this vocabulary has no dynamics segment (K = 0)")
+    if dynamics.ndim != 2 or dynamics.shape[1] < k:
+      raise ValueError(f"dynamics: expected shape [B, >= {k}], got {list(dynamics.shape)}")
+    d = dynamics[:, :k]
+    slot = np.arange(k) % self.tokens_per_step
+    if np.any(d < np.asarray(self.dyn_low)[slot]) or np.any(d >= np.asarray(self.dyn_high)[slot]):
+      raise ValueError("dynamics: expected each slot's ids inside the tokenizer's token_range")
+    b = d.shape[0]
+    return np.concatenate([np.full((b, 1), BOD), d + self.dyn_offset, np.full((b, 1), EOD)], 1).astype(np.int32)
+
   def targets(self, dynamics: np.ndarray, actions: np.ndarray, lengths: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
     """Targets y [B, max_len] int32 (PAD after EOA) and segment ids [B, max_len] int8.

@@ -125,6 +125,45 @@ def evaluate_policy(policy_dir: str, *, num_test: int = 0, world_cache_dir: str 
           "world_preset": cfg.data.world_preset, "seconds": time.perf_counter() - t0, **out}
 
 
+def cot_oracle(policy_dir: str, *, num_test: int = 0, world_cache_dir: str = "",
+               own: Mapping[str, Any] | None = None) -> dict[str, Any]:
+  """``sft.cot_oracle`` of a finished Dynamics-CoT policy on the test split: PDMS with its own CoT, with the
+  true dynamics tokens forced, and with another scene's. ``own``: that policy's row (its stage's
+  greedy evaluation), whose scores stand in for a third decoding."""
+  assets = policy_kind(policy_dir)
+  if not assets["horizon"]:
+    raise ValueError(f"--cot-oracle {policy_dir!r}: expected a Dynamics-CoT policy, got one without a CoT")
+  samples, data, cfg = load_test_data(policy_dir, assets, num_test=num_test, world_cache_dir=world_cache_dir)
+  planner, _ = sft.load(policy_dir, **cfg.eval.planner_options())
+  modes = sft.COT_ORACLE_MODES if own is None else tuple(m for m in sft.COT_ORACLE_MODES if m != "own")
+  out = sft.cot_oracle(planner, samples, data, cfg.eval.batch_size, modes)
+  if own is not None:
+    acc = own.get("dynamics_accuracy", {}).get("all")
+    out["own"] = {"overall": own["overall"], "pdms_per_family": {f: v["pdms"] for f, v in own["per_family"].items()},
+                  "validity": own["validity"], "format_validity": own["format_validity"],
+                  "cot_accuracy": None if acc is None else acc * own["format_validity"]}
+  method = method_of(assets)
+  return {"method": method, "name": row_name(method), **{m: out[m] for m in sft.COT_ORACLE_MODES}}
+
+
+def cot_oracle_table(oracles: Sequence[Mapping[str, Any]]) -> str:
+  """PDMS (and CoT-token accuracy) of each policy with its own, the true and another scene's CoT."""
+  lines = ["| Model | own CoT | true CoT | another scene's CoT |", "|---|---:|---:|---:|"]
+  for o in oracles:
+    cells = []
+    for m in sft.COT_ORACLE_MODES:
+      acc = o[m].get("cot_accuracy")
+      cells.append(f"{100 * o[m]['overall']['pdms']:.1f}" + ("" if acc is None else f" ({100 * acc:.0f}%)"))
+    lines.append(f"| {o['name']} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+COT_ORACLE_NOTE = ("PDMS on the test split with the CoT each policy writes itself, with the scene's true "
+                   "dynamics tokens forced in its place, and with another test scene's (the actions decoded "
+                   "on from it); in brackets the share of CoT tokens equal to the true ones. A CoT that "
+                   "informs the actions puts the true column well above the other two.")
+
+
 def row_from_summary(policy_dir: str) -> dict[str, Any]:
   """The row a finished SFT / RFT stage already wrote (its summary.json holds ``sft.evaluate``'s output)."""
   assets = policy_kind(policy_dir)
@@ -310,9 +349,11 @@ def planning_figure(policy_dirs: Mapping[str, str], path: str, samples: Any, *, 
 
 # CLI entry point ------------------------------------------------------------------------------------
 def main(preset: str, workdir: str, policies: Sequence[str], *, ego_mlp: str = "", num_test: int = 0,
-         world_cache_dir: str = "", figures: bool = True, relaxed_fast: bool | None = None) -> dict[str, Any]:
+         world_cache_dir: str = "", figures: bool = True, relaxed_fast: bool | None = None,
+         oracle: bool = False) -> dict[str, Any]:
   """Evaluate ``policies`` on the test split of world ``preset`` beside the baselines; write DIR/table.md,
-  DIR/summary.json and DIR/figures/{families,planning}.png. Returns the summary."""
+  DIR/summary.json and DIR/figures/{families,planning}.png. Returns the summary. ``oracle``: also the
+  CoT oracle (``cot_oracle``) of every Dynamics-CoT policy among them."""
   if preset not in wconfig.PRESETS:
     raise ValueError(f"--preset: expected one of {wconfig.PRESETS}, got {preset!r}")
   t0 = time.perf_counter()
@@ -323,20 +364,22 @@ def main(preset: str, workdir: str, policies: Sequence[str], *, ego_mlp: str = "
       raise ValueError(f"--policy {r['policy_dir']!r}: trained on world preset {r['world_preset']!r}, "
                        f"expected --preset {preset!r}")
   planning = {r["name"]: r["policy_dir"] for r in policy_rows} if figures else {}
+  oracle_rows = {r["policy_dir"]: r for r in policy_rows if r["horizon"]} if oracle else {}
   summary = write_evaluation(policy_rows, preset, workdir, ego_mlp=ego_mlp, num_test=num_test,
                              world_cache_dir=world_cache_dir, figures=figures, planning=planning,
-                             seconds_from=t0)
+                             seconds_from=t0, oracle=oracle_rows)
   return summary
 
 
 def write_evaluation(policy_rows: Sequence[Mapping[str, Any]], preset: str, workdir: str, *, ego_mlp: str = "",
                      num_test: int = 0, world_cache_dir: str = "", figures: bool = True,
-                     planning: Mapping[str, str] | None = None, seconds_from: float | None = None
-                     ) -> dict[str, Any]:
+                     planning: Mapping[str, str] | None = None, seconds_from: float | None = None,
+                     oracle: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
   """The evaluation's outputs from the policies' rows (decoded here by ``main``, or read back from their
   stages' summaries by the pipeline): the baselines and the ego-status MLP on the same test scenes,
   DIR/table.md, DIR/figures/families.png, DIR/figures/planning.png for the {label: policy workdir} of
-  ``planning`` and DIR/summary.json. Returns the summary."""
+  ``planning`` and DIR/summary.json. Returns the summary. ``oracle``: {Dynamics-CoT policy workdir: its
+  row}, whose CoT oracles (``cot_oracle``) go into the table and the summary (``cot_oracle``)."""
   os.makedirs(os.path.join(workdir, "figures"), exist_ok=True)
   w = wconfig.get_world_config(preset)
   n = policy_rows[0]["count"] if policy_rows else (num_test or w.num_test)
@@ -346,7 +389,9 @@ def write_evaluation(policy_rows: Sequence[Mapping[str, Any]], preset: str, work
     rows.append(ego_mlp_row(ego_mlp, expected_count=n))
   rows += list(policy_rows)
   check_same_scenes(rows)
-  summary = write_tables(rows, workdir, title=f"PDM Score on the synthetic navtest ({n} scenes, preset {preset})")
+  oracles = [cot_oracle(d, num_test=n, world_cache_dir=world_cache_dir, own=row) for d, row in (oracle or {}).items()]
+  summary = write_tables(rows, workdir, title=f"PDM Score on the synthetic navtest ({n} scenes, preset {preset})",
+                         oracles=oracles)
   if figures:
     families_figure(rows, os.path.join(workdir, "figures", "families.png"))
     if planning:
@@ -358,13 +403,19 @@ def write_evaluation(policy_rows: Sequence[Mapping[str, Any]], preset: str, work
   return summary
 
 
-def write_tables(rows: Sequence[Mapping[str, Any]], workdir: str, title: str = "") -> dict[str, Any]:
-  """DIR/table.md (main + per-family tables); returns the summary dict (not yet written)."""
+def write_tables(rows: Sequence[Mapping[str, Any]], workdir: str, title: str = "",
+                 oracles: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
+  """DIR/table.md (main + per-family tables, and the CoT oracles if any); returns the summary dict (not
+  yet written)."""
   text = main_table(rows, title=title) + "\n\nPDMS per scenario family (%)\n\n" + families_table(rows) + "\n"
+  if oracles:
+    text += "\nDoes the CoT inform the actions? (PDMS, %)\n\n" + cot_oracle_table(oracles) + "\n\n" + COT_ORACLE_NOTE + "\n"
   with open(os.path.join(workdir, "table.md"), "w") as f:
     f.write(text)
-  return {"rows": [dict(r) for r in rows], "table": text,
-          "pdms": {r["method"]: r["overall"]["pdms"] for r in rows}}
+  out = {"rows": [dict(r) for r in rows], "table": text, "pdms": {r["method"]: r["overall"]["pdms"] for r in rows}}
+  if oracles:
+    out["cot_oracle"] = {o["method"]: dict(o) for o in oracles}
+  return out
 
 
 def write_json(obj: Any, path: str) -> None:

@@ -91,6 +91,16 @@ def order_findings(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
   return out
 
 
+def oracle_findings(oracles: Sequence[Mapping[str, Any]]) -> list[str]:
+  """One sentence per policy: how far the true CoT lifts its PDMS over its own and another scene's."""
+  out = []
+  for o in oracles:
+    own, true, other = (100 * o[m]["overall"]["pdms"] for m in ("own", "true", "other_scene"))
+    out.append(f"- {o['name']}: the true dynamics tokens give PDMS {true:.1f}, {true - own:+.1f} over its own "
+               f"CoT ({own:.1f}); another scene's give {other:.1f} ({other - own:+.1f}).")
+  return out
+
+
 def _copy_figure(src: str, dst_dir: str, name: str) -> str | None:
   if not os.path.exists(src):
     return None
@@ -170,8 +180,12 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
            "## Main comparison", "", evaluate.main_table(rows), "",
            "Latency: median wall time of one batch-1 plan on this machine (CPU unless stated).", "",
            "## Training stages (the paper's ablation)", "", training_stage_table(by_method), "",
-           *order_findings(by_method), "",
-           "## PDMS per scenario family", "", evaluate.families_table(rows), ""]
+           *order_findings(by_method), ""]
+  oracles = list((ev.get("cot_oracle") or {}).values())
+  if oracles:
+    lines += ["## Does the CoT inform the actions?", "", evaluate.cot_oracle_table(oracles), "",
+              evaluate.COT_ORACLE_NOTE, "", *oracle_findings(oracles), ""]
+  lines += ["## PDMS per scenario family", "", evaluate.families_table(rows), ""]
   if figs["families"]:
     lines += [f"![PDMS per family]({figs['families']})", ""]
   lines += ["## Planning with and without Dynamics CoT", ""]
@@ -253,6 +267,8 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
                                        if k in r}} for r in rows},
              "pdms": {r["method"]: r["overall"]["pdms"] for r in rows},
              "findings": order_findings(by_method),
+             "cot_oracle": {o["method"]: {m: o[m]["overall"]["pdms"] for m in ("own", "true", "other_scene")}
+                            for o in oracles},
              "tokenizer": {k: tok[k] for k in ("image", "bev", "codes") if k in tok},
              "stage_seconds": {k: v.get("seconds") for k, v in state.get("stages", {}).items()},
              "total_seconds": total, "span_seconds": span, "figures": {k: v for k, v in figs.items() if v}}

@@ -28,7 +28,7 @@ import hashlib
 import json
 import os
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import chex
 import jax
@@ -707,10 +707,10 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
   return out
 
 
-def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int
+def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int, prefix: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
   """Plans of every context of ``data``: (trajectory [N, 8, 3], valid [N], format valid [N], FAST symbol
-  count exact [N], dynamics, generated ids [N, L])."""
+  count exact [N], dynamics, generated ids [N, L]). ``prefix`` [N, P]: each sequence's given beginning."""
   n = len(data)
   trajs, valid, vformat, exact, dyn, tokens = [], [], [], [], [], []
   for s in tqdm(range(0, n, batch_size), desc="evaluate", leave=False):
@@ -718,7 +718,7 @@ def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int
     real = np.arange(s, s + batch_size) < n
     obs = planner_lib.Observation(images=data.images[idx], instruction=data.instruction[idx],
                                   ego_state=data.ego_state[idx])
-    p = planner.plan(obs)
+    p = planner.plan(obs, prefix=None if prefix is None else prefix[idx])
     trajs.append(p.trajectory[real])
     valid.append(p.valid[real])
     vformat.append(p.valid_format[real])
@@ -726,6 +726,44 @@ def decode_all(planner: planner_lib.Planner, data: SFTData, batch_size: int
     dyn.append(p.dynamics[real])
     tokens.append(p.tokens[real])
   return tuple(np.concatenate(x) for x in (trajs, valid, vformat, exact, dyn, tokens))
+
+
+COT_ORACLE_SEED = 0  # the permutation that hands each scene another scene's CoT
+
+
+COT_ORACLE_MODES: tuple[str, ...] = ("own", "true", "other_scene")
+
+
+def cot_oracle(planner: planner_lib.Planner, samples: Any, data: SFTData, batch_size: int = 64,
+               modes: Sequence[str] = COT_ORACLE_MODES) -> dict[str, Any]:
+  """How much the actions of a Dynamics-CoT policy use its CoT: the test split planned three ways.
+
+  ``own``: the model's own greedy CoT (the ordinary evaluation); ``true``: the CoT forced to the
+  scene's true dynamics tokens (the frozen encoder's, ``data.dynamics``), the actions decoded on from
+  it; ``other_scene``: the CoT of another test scene (a fixed permutation). Each entry holds PDMS,
+  its sub-scores, PDMS per family, ADE and validity. If ``true`` is far above ``own``, the actions
+  read the CoT and a better CoT prediction would pay; if ``true``, ``own`` and ``other_scene`` are
+  close, the actions hardly depend on the CoT. ``modes``: which of the three to run.
+  """
+  k = planner.vocab.num_dyn_tokens
+  if not k:
+    raise ValueError("cot_oracle: expected a Dynamics-CoT policy (horizon K > 0), got one without a CoT")
+  unknown = sorted(set(modes) - set(COT_ORACLE_MODES))
+  if unknown:
+    raise ValueError(f"cot_oracle: modes expected among {COT_ORACLE_MODES}, got {unknown}")
+  truth = planner.vocab.cot_prefix(data.dynamics)
+  other = truth[np.random.default_rng(COT_ORACLE_SEED).permutation(len(truth))]
+  out = {}
+  prefixes = {"own": None, "true": truth, "other_scene": other}
+  for name in modes:
+    prefix = prefixes[name]
+    traj, valid, vformat, _, dyn, _ = decode_all(planner, data, batch_size, prefix)
+    r = baselines.evaluate(traj, samples)
+    match = (dyn == data.dynamics[:, :k]) & vformat[:, None]  # CoT tokens equal to the scene's true ones
+    out[name] = {"overall": r["overall"], "pdms_per_family": {f: v["pdms"] for f, v in r["per_family"].items()},
+                 "validity": float(valid.mean()), "format_validity": float(vformat.mean()),
+                 "cot_accuracy": float(match.mean())}
+  return out
 
 
 def measure_latency(planner: planner_lib.Planner, data: SFTData, samples: int) -> float | None:

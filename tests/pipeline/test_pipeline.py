@@ -173,7 +173,11 @@ def test_report_from_stage_outputs(tmp_path):
           _row("sft_dynamics", 0.766, validity=0.89, format_validity=1.0, latency_ms_batch1=15.0),
           _row("rft_none", 0.755), _row("rft_dynamics", 0.781)]
   (wd / "evaluation").mkdir()
-  (wd / "evaluation" / "summary.json").write_text(json.dumps({"rows": rows}))
+  oracle = {m: {"overall": {"pdms": p}, "cot_accuracy": a} for m, p, a in
+            (("own", 0.766, 0.47), ("true", 0.770, 1.0), ("other_scene", 0.765, 0.02))}
+  (wd / "evaluation" / "summary.json").write_text(json.dumps(
+      {"rows": rows, "cot_oracle": {"sft_dynamics": {"method": "sft_dynamics", "name": "SFT + Dynamics CoT",
+                                                     **oracle}}}))
   state = {"preset": "small", "commit": "abc123", "stages": {
       "tokenizer": {"status": "done", "seconds": 464.0, "commit": "abc123",
                     "started": "2026-12-21T10:00:00+00:00", "finished": "2026-12-21T10:07:44+00:00"},
@@ -191,10 +195,14 @@ def test_report_from_stage_outputs(tmp_path):
   assert "sum of the stages' wall times** | | 12:44 |" in stages and "last finish** (stages" in stages
   assert "| 10:00 |" in stages  # 10:00:00 to 10:10:00
   assert "15.0" in text and "Commit `abc123`" in text
+  cot = text.split("## Does the CoT inform the actions?")[1]
+  assert "| SFT + Dynamics CoT | 76.6 (47%) | 77.0 (100%) | 76.5 (2%) |" in cot
+  assert "the true dynamics tokens give PDMS 77.0, +0.4 over its own CoT (76.6); another scene's give 76.5 (-0.1)" in cot
   summary = json.load(open(wd / "summary.json"))
   assert summary["pdms"]["rft_dynamics"] == pytest.approx(0.781) and len(summary["pdms"]) == 7
   assert summary["stage_seconds"]["tokenizer"] == 464.0
   assert summary["total_seconds"] == 764.0 and summary["span_seconds"] == 600.0
+  assert summary["cot_oracle"]["sft_dynamics"]["true"] == pytest.approx(0.770)
 
 
 def test_tables_and_scene_count_check():

@@ -142,6 +142,35 @@ def test_logps_are_the_teacher_forced_log_probs(setup):
   assert np.all(np.asarray(gen.tokens)[~live] == vocab_lib.PAD)
 
 
+def test_a_given_prefix_begins_the_sequence_and_decoding_goes_on_from_it(setup):
+  """Forcing the greedy sequence's own beginning gives the greedy sequence back; forcing another
+  beginning (a CoT of another context) keeps it and decodes on from it, with the model's log-probs."""
+  vocab, cfg, params, obs, txt = setup
+  model = policy_lib.Policy(cfg)
+  conf = decoding.DecodeConfig()
+  gen = jax.jit(lambda prefix: decoding.generate(model, params, vocab, jnp.asarray(obs.images), txt,
+                                                 jnp.asarray(obs.ego_state), jax.random.key(0), conf, prefix))
+  free = _run(decoding.generate, setup, conf)
+  p = vocab.num_dyn_tokens + 2
+  same = gen(free.tokens[:, :p])
+  np.testing.assert_array_equal(np.asarray(same.tokens), np.asarray(free.tokens))
+  rng = np.random.default_rng(1)
+  truth = rng.integers(0, 64, (B, vocab.num_dyn_tokens))
+  truth[:, 4:8] += 64  # the env slots hold env-codebook ids
+  prefix = vocab.cot_prefix(truth)
+  assert prefix.shape == (B, p) and (prefix[:, 0] == vocab_lib.BOD).all() and (prefix[:, -1] == vocab_lib.EOD).all()
+  forced = gen(jnp.asarray(prefix))
+  np.testing.assert_array_equal(np.asarray(forced.tokens)[:, :p], prefix)
+  assert not np.array_equal(np.asarray(forced.tokens)[:, :p], np.asarray(free.tokens)[:, :p])
+  tf = _sequence_logps(model, params, jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state), forced.tokens)
+  live = np.arange(vocab.max_len)[None] < np.asarray(forced.length)[:, None]
+  np.testing.assert_allclose(np.asarray(tf)[live], np.asarray(forced.logps)[live], atol=1e-4)
+  with pytest.raises(ValueError, match="prefix expected int"):
+    gen(jnp.zeros((B, vocab.max_len + 1), jnp.int32))
+  with pytest.raises(ValueError, match="token_range"):
+    vocab.cot_prefix(truth[:, ::-1])  # env ids in ego slots
+
+
 def test_constrained_sampling_always_decodes(setup, fast_tok):
   vocab = setup[0]
   gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5, constrained=True), key=7)
@@ -189,6 +218,10 @@ def test_planner_checks_inputs_and_compiles_once(setup, fast_tok):
   with pytest.raises(ValueError, match="instruction: expected word ids"):
     p.plan(planner_lib.Observation(images=obs.images, instruction=obs.instruction + 100,
                                    ego_state=obs.ego_state))
+  with pytest.raises(ValueError, match="prefix expected int ids"):
+    p.plan(obs, prefix=np.zeros((B + 1, 2), np.int32))
+  with pytest.raises(ValueError, match="prefix ids expected in"):
+    p.plan(obs, prefix=np.full((B, 2), vocab.size, np.int32))
 
 
 def test_redecode_equals_planning_and_checks_its_ids(setup, fast_tok):

@@ -1,5 +1,6 @@
 """Stage 2 end to end on the tiny world: data, SFT for both CoT modes, resume, evaluation, hand-off errors."""
 
+import dataclasses
 import json
 import os
 
@@ -12,7 +13,9 @@ from dynvla_jax.actions import fast
 from dynvla_jax.models import dynamics_tokenizer as dt
 from dynvla_jax.models import layers
 from dynvla_jax.models import policy as policy_lib
+from dynvla_jax.policy import decoding
 from dynvla_jax.policy import vocab as vocab_lib
+from dynvla_jax.stages import evaluate
 from dynvla_jax.stages import sft
 from dynvla_jax.stages import tokenizer as tok_stage
 from dynvla_jax.train import loop
@@ -71,6 +74,24 @@ def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
   assert [r["step"] for r in rows] == [2, 4] and all(np.isfinite(r["loss/dyn"]) for r in rows)
   planner, assets = sft.load(wd)
   assert assets["stage"] == "sft" and planner.vocab.horizon == 1 and planner.vocab.max_len == 1 + 8 + 2 + 25
+  # The CoT oracle: its "own" row is the ordinary greedy evaluation; "true" plans from the true tokens.
+  cfg = _cfg(4, tokenizer_dir=tok_dir, horizon="1", **NOISE)
+  ctx = sft.prepare(cfg, wd, ds=ds)
+  oracle = sft.cot_oracle(planner, ctx["test_samples"], ctx["test"], batch_size=8)
+  s2_again = sft.evaluate(planner, ctx["test_samples"], ctx["test"], cfg.eval, other=False)
+  assert oracle["own"]["overall"] == s2_again["overall"]
+  assert oracle["own"]["cot_accuracy"] == pytest.approx(s2_again["dynamics_accuracy"]["all"] * s2_again["format_validity"])
+  assert oracle["true"]["cot_accuracy"] == oracle["true"]["format_validity"]  # every well-formed CoT is the truth
+  # Constrained, every sequence is well formed: the forced CoT is the truth everywhere, another scene's is not.
+  constrained = dataclasses.replace(planner, decode=decoding.DecodeConfig(constrained=True))
+  oracle = sft.cot_oracle(constrained, ctx["test_samples"], ctx["test"], batch_size=8)
+  assert oracle["true"]["cot_accuracy"] == 1.0 and oracle["true"]["validity"] == 1.0
+  assert oracle["other_scene"]["cot_accuracy"] < 1.0
+  # The evaluation's CoT oracle of the finished run (its own data path): "own" is the stage's evaluation.
+  row = evaluate.cot_oracle(wd)
+  assert row["method"] == "sft_dynamics_k1" and row["own"]["overall"] == s2["overall"]
+  assert f"| {row['name']} |" in evaluate.cot_oracle_table([row])
+  assert set(oracle["true"]["pdms_per_family"]) <= set(s2_again["per_family"])
   with pytest.raises(ValueError, match="different config"):  # a changed horizon is not a resume
     sft.main(_cfg(6, tokenizer_dir=tok_dir, horizon="2", **NOISE), wd, ds=ds)
 
@@ -84,6 +105,8 @@ def test_without_cot_needs_no_tokenizer(tmp_path, ds):
   opts = {"model.symbol_position": "true", "fast.bpe": "false", "loss.act_smoothing": "1.0"}
   s = sft.main(_cfg(2, cot="none", **opts), wd, ds=ds)
   assert s["cot"] == "none" and s["horizon"] == 0 and "dynamics_accuracy" not in s
+  with pytest.raises(ValueError, match="expected a Dynamics-CoT policy"):
+    sft.cot_oracle(sft.load(wd)[0], None, None)
   assert 0.0 <= s["validity"] <= 1.0 and np.isfinite(s["overall"]["pdms"])
   assert json.load(open(os.path.join(wd, "config.json")))["loss"]["act_smoothing"] == 1.0
   planner, _ = sft.load(wd)
