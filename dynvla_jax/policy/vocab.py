@@ -172,12 +172,7 @@ class Vocab:
     seg = np.zeros((b, self.max_len), np.int8)
     k = self.num_dyn_tokens
     if self.horizon:
-      d = dynamics[:, :k]
-      slot = np.arange(k) % self.tokens_per_step
-      lo, hi = np.asarray(self.dyn_low)[slot], np.asarray(self.dyn_high)[slot]
-      if np.any(d < lo) or np.any(d >= hi):
-        raise ValueError("dynamics: expected each slot's ids inside the tokenizer's token_range")
-      y[:, 0], y[:, 1:k + 1], y[:, k + 1], y[:, k + 2] = BOD, d + self.dyn_offset, EOD, BOA
+      y[:, :k + 2], y[:, k + 2] = self.cot_prefix(dynamics), BOA
       seg[:, :k + 2] = 1
     else:
       y[:, 0] = BOA

@@ -139,9 +139,8 @@ def cot_oracle(policy_dir: str, *, num_test: int = 0, world_cache_dir: str = "",
   out = sft.cot_oracle(planner, samples, data, cfg.eval.batch_size, modes)
   if own is not None:
     acc = own.get("dynamics_accuracy", {}).get("all")
-    out["own"] = {"overall": own["overall"], "pdms_per_family": {f: v["pdms"] for f, v in own["per_family"].items()},
-                  "validity": own["validity"], "format_validity": own["format_validity"],
-                  "cot_accuracy": None if acc is None else acc * own["format_validity"]}
+    out["own"] = sft.oracle_entry(own, own["validity"], own["format_validity"],
+                                  None if acc is None else acc * own["format_validity"])
   method = method_of(assets)
   return {"method": method, "name": row_name(method), **{m: out[m] for m in sft.COT_ORACLE_MODES}}
 
@@ -364,22 +363,21 @@ def main(preset: str, workdir: str, policies: Sequence[str], *, ego_mlp: str = "
       raise ValueError(f"--policy {r['policy_dir']!r}: trained on world preset {r['world_preset']!r}, "
                        f"expected --preset {preset!r}")
   planning = {r["name"]: r["policy_dir"] for r in policy_rows} if figures else {}
-  oracle_rows = {r["policy_dir"]: r for r in policy_rows if r["horizon"]} if oracle else {}
   summary = write_evaluation(policy_rows, preset, workdir, ego_mlp=ego_mlp, num_test=num_test,
                              world_cache_dir=world_cache_dir, figures=figures, planning=planning,
-                             seconds_from=t0, oracle=oracle_rows)
+                             seconds_from=t0, oracle=oracle)
   return summary
 
 
 def write_evaluation(policy_rows: Sequence[Mapping[str, Any]], preset: str, workdir: str, *, ego_mlp: str = "",
                      num_test: int = 0, world_cache_dir: str = "", figures: bool = True,
                      planning: Mapping[str, str] | None = None, seconds_from: float | None = None,
-                     oracle: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
+                     oracle: bool = False) -> dict[str, Any]:
   """The evaluation's outputs from the policies' rows (decoded here by ``main``, or read back from their
   stages' summaries by the pipeline): the baselines and the ego-status MLP on the same test scenes,
   DIR/table.md, DIR/figures/families.png, DIR/figures/planning.png for the {label: policy workdir} of
-  ``planning`` and DIR/summary.json. Returns the summary. ``oracle``: {Dynamics-CoT policy workdir: its
-  row}, whose CoT oracles (``cot_oracle``) go into the table and the summary (``cot_oracle``)."""
+  ``planning`` and DIR/summary.json. Returns the summary. ``oracle``: the CoT oracle (``cot_oracle``) of
+  every Dynamics-CoT row goes into the table and the summary (``cot_oracle``)."""
   os.makedirs(os.path.join(workdir, "figures"), exist_ok=True)
   w = wconfig.get_world_config(preset)
   n = policy_rows[0]["count"] if policy_rows else (num_test or w.num_test)
@@ -389,7 +387,8 @@ def write_evaluation(policy_rows: Sequence[Mapping[str, Any]], preset: str, work
     rows.append(ego_mlp_row(ego_mlp, expected_count=n))
   rows += list(policy_rows)
   check_same_scenes(rows)
-  oracles = [cot_oracle(d, num_test=n, world_cache_dir=world_cache_dir, own=row) for d, row in (oracle or {}).items()]
+  oracles = [cot_oracle(r["policy_dir"], num_test=n, world_cache_dir=world_cache_dir, own=r)
+             for r in policy_rows if oracle and r["horizon"]]
   summary = write_tables(rows, workdir, title=f"PDM Score on the synthetic navtest ({n} scenes, preset {preset})",
                          oracles=oracles)
   if figures:

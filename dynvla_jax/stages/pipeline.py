@@ -252,7 +252,7 @@ def _evaluation(ctx: Context) -> dict[str, Any]:
       policy_rows, ctx.preset, ctx.path("evaluation"),
       ego_mlp=ctx.path("ego_mlp"), world_cache_dir=ctx.world_cache,
       planning={"w/o CoT": ctx.path("sft_none"), "Dynamics CoT": ctx.path("sft_dynamics")},
-      oracle={r["policy_dir"]: r for r in policy_rows if r["horizon"]})
+      oracle=True)
   return {"pdms": summary["pdms"]}
 
 

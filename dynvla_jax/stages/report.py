@@ -151,7 +151,7 @@ def stage_span(state: Mapping[str, Any]) -> float | None:
 
 def write(workdir: str, state: Mapping[str, Any]) -> str:
   """Write ``workdir/report.md`` and ``workdir/summary.json`` from the finished stages; returns the path."""
-  from dynvla_jax.stages import evaluate
+  from dynvla_jax.stages import evaluate, sft
 
   ev = load_json(os.path.join(workdir, "evaluation", "summary.json"))
   if ev is None:
@@ -267,7 +267,7 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
                                        if k in r}} for r in rows},
              "pdms": {r["method"]: r["overall"]["pdms"] for r in rows},
              "findings": order_findings(by_method),
-             "cot_oracle": {o["method"]: {m: o[m]["overall"]["pdms"] for m in ("own", "true", "other_scene")}
+             "cot_oracle": {o["method"]: {m: o[m]["overall"]["pdms"] for m in sft.COT_ORACLE_MODES}
                             for o in oracles},
              "tokenizer": {k: tok[k] for k in ("image", "bev", "codes") if k in tok},
              "stage_seconds": {k: v.get("seconds") for k, v in state.get("stages", {}).items()},

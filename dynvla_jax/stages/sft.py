@@ -28,7 +28,7 @@ import hashlib
 import json
 import os
 import time
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import chex
 import jax
@@ -760,10 +760,16 @@ def cot_oracle(planner: planner_lib.Planner, samples: Any, data: SFTData, batch_
     traj, valid, vformat, _, dyn, _ = decode_all(planner, data, batch_size, prefix)
     r = baselines.evaluate(traj, samples)
     match = (dyn == data.dynamics[:, :k]) & vformat[:, None]  # CoT tokens equal to the scene's true ones
-    out[name] = {"overall": r["overall"], "pdms_per_family": {f: v["pdms"] for f, v in r["per_family"].items()},
-                 "validity": float(valid.mean()), "format_validity": float(vformat.mean()),
-                 "cot_accuracy": float(match.mean())}
+    out[name] = oracle_entry(r, float(valid.mean()), float(vformat.mean()), float(match.mean()))
   return out
+
+
+def oracle_entry(scores: Mapping[str, Any], validity: float, format_validity: float,
+                 cot_accuracy: float | None) -> dict[str, Any]:
+  """One way of ``cot_oracle``: PDMS and sub-scores (``scores``: ``baselines.evaluate``'s "overall" and
+  "per_family"), PDMS per family, validity and the share of CoT tokens equal to the true ones."""
+  return {"overall": scores["overall"], "pdms_per_family": {f: v["pdms"] for f, v in scores["per_family"].items()},
+          "validity": validity, "format_validity": format_validity, "cot_accuracy": cot_accuracy}
 
 
 def measure_latency(planner: planner_lib.Planner, data: SFTData, samples: int) -> float | None:
