@@ -39,15 +39,28 @@ def _transformer_flops(seq: int, d: int, f: int, depth: int) -> int:
   return depth * per_layer
 
 
+def _embed_flops(c: dt.TokenizerConfig) -> int:
+  """FLOPs of the encoder's patch embedding (the stem's convolutions for frame_fusion='conv')."""
+  if c.frame_fusion != "conv":
+    return 2 * (2 * c.num_patches) * c.patch_size**2 * 3 * c.hidden
+  n = c.patch_size.bit_length() - 1
+  h, w, cin, total = c.image_size[0], c.image_size[1], 6, 0
+  for i in range(n):
+    h, w, cout = h // 2, w // 2, max(c.hidden >> (n - 1 - i), 8)
+    total += 2 * h * w * 9 * cin * cout
+    cin = cout
+  return total + 2 * c.num_patches * c.hidden * c.hidden
+
+
 def forward_flops(c: dt.TokenizerConfig) -> dict[str, int]:
   """Matmul FLOPs of one example's forward pass, by component (2 * m * n * k each)."""
   n, d, v = c.num_tokens, c.hidden, c.d_vq
-  np_, nd, nb = c.num_patches, c.num_dec_patches, c.num_bev_patches
-  pix, dpix, bpix = c.patch_size**2 * 3, c.img_dec_patch**2 * 3, c.bev_patch_size**2 * c.num_bev_classes
+  nd, nb = c.num_dec_patches, c.num_bev_patches
+  dpix, bpix = c.img_dec_patch**2 * 3, c.bev_patch_size**2 * c.num_bev_classes
   out = {
-      # Either fusion embeds 2S patches' pixels; "tubelet" runs the transformer over S of them.
-      "encoder": 2 * (2 * np_) * pix * d + _transformer_flops(c.num_enc_patches + n, d, c.mlp_dim,
-                                                              c.enc_layers)
+      # "sequence" and "tubelet" embed 2S patches' pixels ("tubelet" runs the transformer over S of
+      # them); "conv" runs its stem over both frames, then a D x D projection of S tokens.
+      "encoder": _embed_flops(c) + _transformer_flops(c.num_enc_patches + n, d, c.mlp_dim, c.enc_layers)
                  + 2 * n * d * v,
       "vq": 2 * n * v * (c.m_ego if c.decouple else c.vocab_size) * (1 if not c.decouple else 1),
   }

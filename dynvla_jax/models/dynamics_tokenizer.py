@@ -61,6 +61,7 @@ VARIANTS: dict[str, dict[str, int]] = {
 
 
 _check = checks.checker("TokenizerConfig")
+FRAME_FUSIONS = ("sequence", "tubelet", "conv")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +77,11 @@ class TokenizerConfig:
   # tokens, frame t and t+1 told apart by their position embeddings, so any comparison of the frames has
   # to be learned by attention. "tubelet" stacks each patch location's two frames along the channels
   # (VideoMAE's two-frame tubelets): S tokens of 2*P*P*3 values, whose linear embedding can take the
-  # frame difference directly, and half the encoder sequence.
+  # frame difference directly, and half the encoder sequence. "conv" stacks the two whole frames along
+  # the channels and runs a convolutional stem over them (log2 P stride-2 3x3 convolutions, widths
+  # doubling up to ``hidden``, GELU between; Xiao et al. 2021, "Early convolutions help transformers see
+  # better"): S tokens, each seeing both frames' pixels through nonlinear local filters, as an
+  # early-fusion CNN does. Needs a power-of-two ``patch_size``.
   frame_fusion: str = "sequence"
   # Image patch side of the image decoder (0 = patch_size). The decoder's head maps one token to P*P*3
   # pixels: with P = 16 at width 192 it cannot re-draw shifted texture, so a finer decoder patch buys
@@ -146,8 +151,11 @@ class TokenizerConfig:
     _check(len(self.action_mean) == 3, "action_mean", "three floats", self.action_mean)
     _check(self.dtype in ("float32", "bfloat16"), "dtype", "'float32' or 'bfloat16'", self.dtype)
     _check(self.quantizer in ("vq", "fsq"), "quantizer", "'vq' or 'fsq'", self.quantizer)
-    _check(self.frame_fusion in ("sequence", "tubelet"), "frame_fusion", "'sequence' or 'tubelet'",
-           self.frame_fusion)
+    _check(self.frame_fusion in FRAME_FUSIONS, "frame_fusion", f"one of {FRAME_FUSIONS}", self.frame_fusion)
+    if self.frame_fusion == "conv":
+      _check(self.patch_size >= 2 and self.patch_size & (self.patch_size - 1) == 0, "patch_size",
+             "a power of two >= 2 for frame_fusion='conv' (one stride-2 convolution per halving)",
+             self.patch_size)
     if self.quantizer == "fsq":
       _check(isinstance(self.fsq_levels, tuple) and len(self.fsq_levels) >= 1
              and all(isinstance(v, int) and v >= 2 for v in self.fsq_levels), "fsq_levels",
@@ -173,7 +181,7 @@ class TokenizerConfig:
 
   @property
   def num_enc_patches(self) -> int:
-    """Patch tokens in the encoder's sequence: 2S for "sequence", S for "tubelet"."""
+    """Patch tokens in the encoder's sequence: 2S for "sequence", S for "tubelet" and "conv"."""
     return self.num_patches * (2 if self.frame_fusion == "sequence" else 1)
 
   @property
@@ -290,6 +298,8 @@ class DynamicsTokenizer(nn.Module):
     # Encoder E_dyn over [x_t, x_{t+1}, Q_ego, Q_env]. Frame t and t+1 get distinct position
     # embeddings (or, fused as tubelets, distinct input channels): the order of the two frames is what
     # gives the dynamics a direction.
+    if c.frame_fusion == "conv":
+      self.enc_stem = layers.ConvStem(c.hidden, c.patch_size, dtype=dt, name="enc_stem")
     self.enc_embed = nn.Dense(c.hidden, dtype=dt, name="enc_embed")
     self.enc_pos = layers.PosEmbed(c.num_enc_patches, name="enc_pos")
     if c.decouple:
@@ -335,12 +345,14 @@ class DynamicsTokenizer(nn.Module):
     c = self.config
     check_images(obs_t, "O_t", c.image_size)
     check_images(obs_t1, "O_t1", c.image_size)
-    x_t = layers.patchify(image_to_float(obs_t), c.patch_size)  # [B, S, P*P*3]
-    x_t1 = layers.patchify(image_to_float(obs_t1), c.patch_size)
-    if c.frame_fusion == "sequence":
-      x = jnp.concatenate([x_t, x_t1], axis=1)  # [B, 2S, P*P*3]
+    if c.frame_fusion == "conv":
+      pair = jnp.concatenate([image_to_float(obs_t), image_to_float(obs_t1)], axis=-1)  # [B, H, W, 6]
+      x = self.enc_stem(pair.astype(c.dtype))  # [B, S, D]
     else:
-      x = jnp.concatenate([x_t, x_t1], axis=2)  # [B, S, 2*P*P*3]
+      x_t = layers.patchify(image_to_float(obs_t), c.patch_size)  # [B, S, P*P*3]
+      x_t1 = layers.patchify(image_to_float(obs_t1), c.patch_size)
+      # [B, 2S, P*P*3] as a sequence, [B, S, 2*P*P*3] as tubelets
+      x = jnp.concatenate([x_t, x_t1], axis=1 if c.frame_fusion == "sequence" else 2)
     x = self.enc_pos(self.enc_embed(x.astype(c.dtype)))
     q = jnp.concatenate([self.q_ego, self.q_env]) if c.decouple else self.queries
     q = jnp.broadcast_to(q.astype(x.dtype)[None], (x.shape[0],) + q.shape)

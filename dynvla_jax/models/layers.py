@@ -50,6 +50,35 @@ class PosEmbed(nn.Module):
     return x + pe.astype(x.dtype)[None]
 
 
+class ConvStem(nn.Module):
+  """A convolutional patchifier: [B, Hh*P, Ww*P, C] -> [B, Hh*Ww, D], patches in ``patchify``'s order.
+
+  log2(P) stride-2 3x3 convolutions whose widths double up to D (D / 2^(n-1), ..., D / 2, D), GELU
+  between them; the last has no activation (the caller's Dense is the 1x1 projection of Xiao et al.
+  2021). Every output token sees a (2P - 1)-pixel window of all input channels through nonlinear filters,
+  where ``patchify`` + Dense is one linear map of its own P x P pixels.
+  """
+
+  hidden: int
+  patch: int
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    n = self.patch.bit_length() - 1
+    if self.patch < 2 or 2**n != self.patch:
+      raise ValueError(f"ConvStem: expected a power-of-two patch >= 2, got {self.patch}")
+    b, h, w, _ = x.shape
+    if h % self.patch or w % self.patch:
+      raise ValueError(f"ConvStem: expected height and width divisible by {self.patch}, got {(h, w)}")
+    for i in range(n):
+      width = max(self.hidden >> (n - 1 - i), 8)
+      x = nn.Conv(width, (3, 3), strides=(2, 2), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
+      if i < n - 1:
+        x = nn.gelu(x, approximate=True)
+    return x.reshape(b, (h // self.patch) * (w // self.patch), x.shape[-1])
+
+
 class MlpBlock(nn.Module):
   """Dense(F) -> GELU -> Dense(D)."""
 

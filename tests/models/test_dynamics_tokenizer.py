@@ -25,7 +25,7 @@ def default():
 
 @pytest.mark.parametrize("switch", [{}, {"decouple": False}, {"image_branch": False}, {"bev_branch": False},
                                     {"n_ego": 2, "n_env": 6, "m_ego": 8, "m_env": 32}, {"dec_patch_size": 4},
-                                    {"frame_fusion": "tubelet"}])
+                                    {"frame_fusion": "tubelet"}, {"frame_fusion": "conv"}])
 def test_shapes_for_each_ablation(switch):
   # Shapes by tracing only (jax.eval_shape): no compilation, so every switch costs milliseconds.
   cfg = dt.TokenizerConfig(**{**TINY, **switch})
@@ -52,11 +52,18 @@ def test_shapes_for_each_ablation(switch):
   assert aux["tokens"].shape == (3, cfg.num_tokens)
   assert ("action_fc1" in params) == cfg.decouple and ("vq_joint" in params) == (not cfg.decouple)
   assert ("img_decoder" in params) == cfg.image_branch and ("bev_decoder" in params) == cfg.bev_branch
-  # The encoder sees 2S patches of one frame (sequence) or S patches of both frames' channels (tubelet).
+  # The encoder sees 2S patches of one frame (sequence), S patches of both frames' channels (tubelet),
+  # or S stem outputs over both whole frames (conv: 8-pixel patches, three stride-2 convolutions).
   s, pix = cfg.num_patches, 8 * 8 * 3
-  tubelet = cfg.frame_fusion == "tubelet"
-  assert params["enc_pos"]["pos_embedding"].shape == ((s if tubelet else 2 * s), cfg.hidden)
-  assert params["enc_embed"]["kernel"].shape == ((2 * pix if tubelet else pix), cfg.hidden)
+  fused = cfg.frame_fusion != "sequence"
+  assert params["enc_pos"]["pos_embedding"].shape == ((s if fused else 2 * s), cfg.hidden)
+  embed_in = {"sequence": pix, "tubelet": 2 * pix, "conv": cfg.hidden}[cfg.frame_fusion]
+  assert params["enc_embed"]["kernel"].shape == (embed_in, cfg.hidden)
+  assert ("enc_stem" in params) == (cfg.frame_fusion == "conv")
+  if cfg.frame_fusion == "conv":
+    widths = [params["enc_stem"][f"conv{i}"]["kernel"].shape for i in range(3)]
+    assert widths == [(3, 3, 6, cfg.hidden // 4), (3, 3, cfg.hidden // 4, cfg.hidden // 2),
+                      (3, 3, cfg.hidden // 2, cfg.hidden)]
 
 
 def test_token_ranges_with_and_without_decoupling(default):
@@ -174,9 +181,12 @@ def test_bad_inputs_raise_value_error(default, case, match):
 
 @pytest.mark.parametrize("field, value", [("patch_size", 5), ("num_heads", 3), ("image_branch", None),
                                           ("dtype", "float16"), ("m_ego", 0), ("quantizer", "rvq"),
-                                          ("fsq_levels", (4, 4, 2)), ("frame_fusion", "stack")])
+                                          ("fsq_levels", (4, 4, 2)), ("frame_fusion", "stack"),
+                                          ("patch_size", 1)])
 def test_invalid_configs_raise(field, value):
   kw = {**TINY, field: value}
+  if field == "patch_size" and value == 1:  # divides the image, but the conv stem needs a power of two >= 2
+    kw.update(frame_fusion="conv")
   if field == "image_branch":
     kw.update(image_branch=False, bev_branch=False)
   if field == "fsq_levels":  # 32 codes for TINY's codebooks of 16

@@ -35,3 +35,20 @@ def test_transformer_shapes_and_position_embedding():
   assert pp["params"]["pos_embedding"].shape == (7, 16)
   np.testing.assert_allclose(pe.apply(pp, x) - x, jnp.broadcast_to(pp["params"]["pos_embedding"], x.shape),
                              atol=1e-6)
+
+
+def test_conv_stem_tokens_are_local_patches_in_patchify_order():
+  # Three stride-2 convolutions for 8-pixel patches: a [16, 32] image gives 2 x 4 tokens in row-major
+  # order, each seeing only its neighbourhood (a 15-pixel receptive field).
+  m = layers.ConvStem(hidden=32, patch=8)
+  x = jnp.zeros((1, 16, 32, 6))
+  params = jax.jit(m.init)(jax.random.key(0), x)
+  assert [params["params"][f"conv{i}"]["kernel"].shape[-1] for i in range(3)] == [8, 16, 32]
+  f = jax.jit(m.apply)
+  y = f(params, x)
+  assert y.shape == (1, 8, 32)
+  bumped = f(params, x.at[:, :8, :8].set(1.0))  # the pixels of patch (0, 0)
+  moved = np.abs(np.asarray(bumped - y)).max(axis=-1).reshape(2, 4)
+  assert moved[0, 0] > 1e-3 and np.all(moved[:, 2:] == 0.0)
+  with pytest.raises(ValueError, match="power-of-two"):
+    layers.ConvStem(hidden=32, patch=6).init(jax.random.key(0), jnp.zeros((1, 12, 24, 6)))
