@@ -90,6 +90,9 @@ class CodebookConfig:
   restart: bool = False  # re-seed codes whose usage EMA < restart_threshold / M
   restart_every: int = 200  # steps between restart checks
   restart_threshold: float = 0.01  # fraction of uniform usage under which a code counts as dead
+  # The codebooks the restart may re-seed (() = every one): e.g. ("env",) leaves the ego codes, whose
+  # layout the action term shapes, as they are.
+  restart_books: tuple[str, ...] = ()
   # Steps of a quantizer-free warm-up (0 = quantize from the first step, as the paper). For the first
   # quantize_after steps the decoders and the action head read the continuous e_t and there is no VQ
   # loss; after step quantize_after the codebooks are re-initialised from that step's encoder outputs
@@ -179,6 +182,11 @@ class TokenizerStageConfig:
       # them into the frozen basis, where they would not be the codes.
       raise ValueError("TokenizerStageConfig.codebook.restart: expected False with model.vq_linear=True "
                        "(SimVQ codes are a frozen basis times a learned map), got True")
+
+    names = tuple(self.model.codebooks)
+    if not set(self.codebook.restart_books) <= set(names):
+      raise ValueError(f"TokenizerStageConfig.codebook.restart_books: expected names among the model's "
+                       f"codebooks {names} (() = all), got {self.codebook.restart_books}")
 
   def world_config(self) -> wconfig.WorldConfig:
     return wconfig.get_world_config(self.data.world_preset)
@@ -600,6 +608,9 @@ def make_task(cfg: TokenizerStageConfig, train: Clips, lpips_params: Any = None)
       params, usage = params_usage
       usage, n_restarted = dict(usage), {}
       for i, name in enumerate(books):
+        if cfg.codebook.restart_books and name not in cfg.codebook.restart_books:
+          n_restarted[name] = jnp.zeros((), jnp.int32)
+          continue
         key = f"vq_{name}"
         book, u, n = vq_lib.restart_dead_codes(params[key]["codebook"], usage[name],
                                                jax.lax.stop_gradient(aux["vq_inputs"][name]),

@@ -101,6 +101,19 @@ def test_unknown_override_key_names_the_valid_ones():
     config_lib.parse_cli(["--workdir", "/tmp/x", "modle.hidden=3"], stage.PRESETS)
 
 
+def test_restart_of_one_codebook_leaves_the_other(tmp_path):
+  # Threshold 1.0 re-seeds every code under uniform usage at every step, but only in the env codebook.
+  cfg = _config(3, restart="true", restart_every="1", restart_threshold="1.0", restart_books="env")
+  assert cfg.codebook.restart_books == ("env",)
+  train = stage.load_clips(cfg, "train", 12, str(tmp_path / "data"))
+  result = loop.train(stage.make_task(cfg, train), cfg.optim, cfg.loop, str(tmp_path / "run"))
+  rows = metrics.read(os.path.join(tmp_path / "run", metrics.METRICS_FILE))
+  assert all(r["vq/ego/restarted"] == 0 for r in rows) and any(r["vq/env/restarted"] > 0 for r in rows)
+  assert result.num_traces == 1
+  with pytest.raises(ValueError, match=r"codebook.restart_books: expected names among .*'ego', 'env'"):
+    config_lib.parse_cli(["--workdir", "/tmp/x", "codebook.restart_books=joint"], stage.PRESETS)
+
+
 def test_dead_code_restart_and_fsq_are_exclusive():
   with pytest.raises(ValueError, match=r"codebook.restart: expected False with model.quantizer='fsq'"):
     config_lib.parse_cli(["--workdir", "/tmp/x", "codebook.restart=true", "model.quantizer=fsq"],
