@@ -53,10 +53,10 @@ class PosEmbed(nn.Module):
 class ConvStem(nn.Module):
   """A convolutional patchifier: [B, Hh*P, Ww*P, C] -> [B, Hh*Ww, D], patches in ``patchify``'s order.
 
-  log2(P) stride-2 3x3 convolutions whose widths double up to D (D / 2^(n-1), ..., D / 2, D), GELU
-  between them; the last has no activation (the caller's Dense is the 1x1 projection of Xiao et al.
-  2021). Every output token sees a (2P - 1)-pixel window of all input channels through nonlinear filters,
-  where ``patchify`` + Dense is one linear map of its own P x P pixels.
+  log2(P) stride-2 3x3 convolutions whose widths double up to D (D / 2^(n-1), ..., D / 2, D; at least
+  8), GELU between them; the last has no activation (the caller's Dense is the 1x1 projection of Xiao
+  et al. 2021). Every output token sees a (2P - 1)-pixel window of all input channels through nonlinear
+  filters, where ``patchify`` + Dense is one linear map of its own P x P pixels.
   """
 
   hidden: int
