@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dynvla_jax.models import dynamics_tokenizer as dt
+from dynvla_jax.models import layers
 from dynvla_jax.models import lpips as lpips_lib
 from dynvla_jax.stages import tokenizer as stage
 from dynvla_jax.train import config as config_lib
@@ -43,10 +44,9 @@ def _embed_flops(c: dt.TokenizerConfig) -> int:
   """FLOPs of the encoder's patch embedding (the stem's convolutions for frame_fusion='conv')."""
   if c.frame_fusion != "conv":
     return 2 * (2 * c.num_patches) * c.patch_size**2 * 3 * c.hidden
-  n = c.patch_size.bit_length() - 1
   h, w, cin, total = c.image_size[0], c.image_size[1], 6, 0
-  for i in range(n):
-    h, w, cout = h // 2, w // 2, max(c.hidden >> (n - 1 - i), 8)
+  for cout in layers.conv_stem_widths(c.hidden, c.patch_size):
+    h, w = h // 2, w // 2
     total += 2 * h * w * 9 * cin * cout
     cin = cout
   return total + 2 * c.num_patches * c.hidden * c.hidden

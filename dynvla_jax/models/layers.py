@@ -50,6 +50,14 @@ class PosEmbed(nn.Module):
     return x + pe.astype(x.dtype)[None]
 
 
+def conv_stem_widths(hidden: int, patch: int) -> tuple[int, ...]:
+  """Output widths of ``ConvStem``'s log2(patch) convolutions: doubling up to ``hidden``, at least 8."""
+  n = patch.bit_length() - 1
+  if patch < 2 or 2**n != patch:
+    raise ValueError(f"ConvStem: expected a power-of-two patch >= 2, got {patch}")
+  return tuple(max(hidden >> (n - 1 - i), 8) for i in range(n))
+
+
 class ConvStem(nn.Module):
   """A convolutional patchifier: [B, Hh*P, Ww*P, C] -> [B, Hh*Ww, D], patches in ``patchify``'s order.
 
@@ -65,16 +73,13 @@ class ConvStem(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    n = self.patch.bit_length() - 1
-    if self.patch < 2 or 2**n != self.patch:
-      raise ValueError(f"ConvStem: expected a power-of-two patch >= 2, got {self.patch}")
+    widths = conv_stem_widths(self.hidden, self.patch)
     b, h, w, _ = x.shape
     if h % self.patch or w % self.patch:
       raise ValueError(f"ConvStem: expected height and width divisible by {self.patch}, got {(h, w)}")
-    for i in range(n):
-      width = max(self.hidden >> (n - 1 - i), 8)
+    for i, width in enumerate(widths):
       x = nn.Conv(width, (3, 3), strides=(2, 2), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
-      if i < n - 1:
+      if i < len(widths) - 1:
         x = nn.gelu(x, approximate=True)
     return x.reshape(b, (h // self.patch) * (w // self.patch), x.shape[-1])
 
