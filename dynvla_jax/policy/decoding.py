@@ -43,10 +43,16 @@ class DecodeConfig:
   top_k: int = 0  # keep the k most likely ids before sampling (0 = all)
   top_p: float = 1.0  # nucleus: keep the smallest set of ids whose probability reaches top_p
   constrained: bool = False  # mask the ids the format does not admit at each position
+  # The temperature of the positions before the first action (BOD, the CoT, EOD, BOA); None: ``temperature``.
+  # top-k / top-p apply to both segments.
+  cot_temperature: float | None = None
 
   def __post_init__(self):
     if not 0.0 <= self.temperature <= 10.0:
       raise ValueError(f"DecodeConfig.temperature: expected a float in [0, 10], got {self.temperature!r}")
+    if self.cot_temperature is not None and not 0.0 <= self.cot_temperature <= 10.0:
+      raise ValueError(f"DecodeConfig.cot_temperature: expected None or a float in [0, 10], got "
+                       f"{self.cot_temperature!r}")
     if not isinstance(self.top_k, int) or self.top_k < 0:
       raise ValueError(f"DecodeConfig.top_k: expected an int >= 0, got {self.top_k!r}")
     if not 0.0 < self.top_p <= 1.0:
@@ -92,6 +98,9 @@ def _select(logits, position, remaining, done, key, vocab, config, prefix=None):
   if config.constrained:
     masked = jnp.where(vocab.allowed_next(position, remaining), logits, NEG_INF)
   token = choose(masked, key, config)
+  if config.cot_temperature is not None and config.cot_temperature != config.temperature:
+    cot_token = choose(masked, key, dataclasses.replace(config, temperature=config.cot_temperature))
+    token = jnp.where(position < vocab.action_start, cot_token, token)
   if prefix is not None:
     given = prefix[:, jnp.minimum(position, prefix.shape[1] - 1)]
     token = jnp.where(position < prefix.shape[1], given, token)

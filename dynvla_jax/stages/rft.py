@@ -75,6 +75,9 @@ class GRPOConfig:
   # The rollout temperature of a policy without CoT (0: ``temperature``; ``for_policy`` resolves it). Such
   # a policy samples its plan directly, not after a sampled CoT; at `small` it needs a higher one (_small).
   temperature_without_cot: float = 0.0
+  # The temperature of the CoT segment of a rollout (BOD .. BOA; 0: ``temperature``); its actions keep
+  # ``temperature``. Ignored without CoT.
+  cot_temperature: float = 0.0
   top_k: int = 0  # rollout top-k (0 = off)
   top_p: float = 1.0  # rollout nucleus (1 = off)
   # Constrained rollouts: sample only the ids the format admits at each position (``Vocab.allowed_next``,
@@ -93,6 +96,7 @@ class GRPOConfig:
               ("temperature", 0 < self.temperature <= 10, "a float in (0, 10] (GRPO samples)"),
               ("temperature_without_cot", 0 <= self.temperature_without_cot <= 10,
                "a float in [0, 10] (0: temperature)"),
+              ("cot_temperature", 0 <= self.cot_temperature <= 10, "a float in [0, 10] (0: temperature)"),
               ("adv_eps", self.adv_eps > 0, "a float > 0"), ("log_ratio_clip", self.log_ratio_clip > 0, "> 0"))
     for name, ok, allowed in checks:
       if not ok:
@@ -103,11 +107,12 @@ class GRPOConfig:
     one its rollouts use and ``temperature_without_cot`` 0 (what a run records in its config.json)."""
     use = self.temperature_without_cot if cot_steps == 0 and self.temperature_without_cot > 0 else \
         self.temperature
-    return dataclasses.replace(self, temperature=use, temperature_without_cot=0.0)
+    return dataclasses.replace(self, temperature=use, temperature_without_cot=0.0,
+                               cot_temperature=self.cot_temperature if cot_steps else 0.0)
 
   def decode_config(self) -> decoding.DecodeConfig:
     return decoding.DecodeConfig(temperature=self.temperature, top_k=self.top_k, top_p=self.top_p,
-                                 constrained=self.constrained)
+                                 constrained=self.constrained, cot_temperature=self.cot_temperature or None)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -189,6 +189,21 @@ def test_top_k_one_is_greedy_and_keys_matter(setup):
   assert not np.array_equal(np.asarray(s1.tokens), np.asarray(s2.tokens))
 
 
+def test_cot_temperature_applies_to_the_cot_segment_only(setup):
+  vocab = setup[0]
+  a0 = vocab.action_start
+  greedy = _run(decoding.generate, setup, decoding.DecodeConfig())
+  mixed = [_run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5, cot_temperature=0.0), key)
+           for key in (1, 2)]
+  for m in mixed:  # a greedy CoT segment (BOD .. BOA) under any key, whatever the action temperature
+    np.testing.assert_array_equal(np.asarray(m.tokens[:, :a0]), np.asarray(greedy.tokens[:, :a0]))
+  assert not np.array_equal(np.asarray(mixed[0].tokens[:, a0:]), np.asarray(mixed[1].tokens[:, a0:]))
+  hot = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5), 1)
+  assert not np.array_equal(np.asarray(hot.tokens[:, :a0]), np.asarray(greedy.tokens[:, :a0]))
+  with pytest.raises(ValueError, match="cot_temperature"):
+    decoding.DecodeConfig(cot_temperature=-1.0)
+
+
 def test_group_generation_equals_a_loop_over_keys(setup):
   vocab, cfg, params, obs, txt = setup
   model = policy_lib.Policy(cfg)

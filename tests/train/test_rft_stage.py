@@ -134,6 +134,11 @@ def test_rollout_decoding_follows_the_grpo_settings():
   cfg = rft.get_config("small", **{"grpo.constrained": "true", "grpo.top_p": "0.9"})
   assert cfg.grpo.decode_config() == decoding.DecodeConfig(temperature=1.5, top_p=0.9, constrained=True)
   assert not rft.get_config("small").grpo.decode_config().constrained
+  split = rft.get_config("small", **{"grpo.cot_temperature": "1.0"}).grpo
+  assert split.for_policy(2).decode_config() == decoding.DecodeConfig(temperature=1.5, cot_temperature=1.0)
+  assert split.for_policy(0).decode_config().cot_temperature is None  # no CoT: one temperature
+  with pytest.raises(ValueError, match=r"GRPOConfig.cot_temperature: expected a float in \[0, 10\]"):
+    rft.GRPOConfig(cot_temperature=-1.0)
 
 
 def test_a_policy_without_cot_samples_at_its_own_temperature():
