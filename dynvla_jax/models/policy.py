@@ -54,6 +54,8 @@ VARIANTS: dict[str, dict[str, int]] = {
 
 _check = checks.checker("PolicyConfig")
 
+VISIONS = ("patches", "conv")  # PolicyConfig.vision
+
 
 @dataclasses.dataclass(frozen=True)
 class PolicyConfig:
@@ -88,6 +90,12 @@ class PolicyConfig:
   # [x_t patches, x_{t+1} patches], so a policy initialised from it (``SFTConfig.encoder_init``) needs it
   # to take the encoder's positions over exactly.
   frame_positions: bool = False
+  # How the frames become prefix tokens. "patches" (the paper's ViT embedding): each frame's P x P patches
+  # through one linear map, F N tokens with frame and position embeddings, so motion must be found by
+  # attention between the frames' tokens. "conv": the F frames stacked along the channels (early fusion)
+  # through ``layers.ConvStem``'s log2(P) stride-2 3x3 convolutions, N tokens that each see every
+  # frame's pixels around their patch (the tokenizer's ``frame_fusion="conv"``).
+  vision: str = "patches"
   fast_offset: int = 0  # global id of FAST id 0
   fast_symbols: tuple[int, ...] = ()  # symbols held by each FAST id
   num_symbols: int = 0  # symbols of one trajectory
@@ -105,6 +113,12 @@ class PolicyConfig:
     _check(len(self.ego_scale) == self.ego_state_dim and all(s > 0 for s in self.ego_scale), "ego_scale",
            f"{self.ego_state_dim} positive floats", self.ego_scale)
     _check(self.dtype in ("float32", "bfloat16"), "dtype", "'float32' or 'bfloat16'", self.dtype)
+    _check(self.vision in VISIONS, "vision", f"one of {VISIONS}", self.vision)
+    if self.vision == "conv":
+      _check(self.patch_size >= 2 and self.patch_size & (self.patch_size - 1) == 0, "patch_size",
+             "a power of two >= 2 for vision='conv' (one stride-2 convolution per halving)", self.patch_size)
+      _check(not self.frame_positions, "frame_positions", "False for vision='conv' (the frames are fused "
+             "into one token per patch location, there is no per-frame table)", self.frame_positions)
     if self.symbol_position and self.fast_symbols:
       _check(self.num_symbols >= 1 and 0 <= self.fast_offset
              and self.fast_offset + len(self.fast_symbols) <= self.vocab_size, "fast_symbols",
@@ -117,9 +131,14 @@ class PolicyConfig:
     return (self.image_size[0] // self.patch_size) * (self.image_size[1] // self.patch_size)
 
   @property
+  def num_image_tokens(self) -> int:
+    """Image tokens of the prefix: F N patches, or N fused ones for vision='conv'."""
+    return self.num_patches * (1 if self.vision == "conv" else self.num_frames)
+
+  @property
   def prefix_len(self) -> int:
-    """P = F * N image patches + 1 ego token + instruction words + BOS."""
-    return self.num_frames * self.num_patches + 1 + self.text_len
+    """P = image tokens + 1 ego token + instruction words + BOS."""
+    return self.num_image_tokens + 1 + self.text_len
 
   @property
   def cache_len(self) -> int:
@@ -218,8 +237,12 @@ class Policy(nn.Module):
     c = self.config
     dt = jnp.dtype(c.dtype)
     init = nn.initializers.normal(0.02)
-    self.patch_embed = nn.Dense(c.hidden, dtype=dt, name="patch_embed")
-    if c.frame_positions:
+    if c.vision == "conv":
+      self.vision_stem = layers.ConvStem(c.hidden, c.patch_size, dtype=dt, name="vision_stem")
+    self.patch_embed = nn.Dense(c.hidden, dtype=dt, name="patch_embed")  # after the stem: its 1x1 projection
+    if c.vision == "conv":
+      self.patch_pos_embedding = self.param("patch_pos_embedding", init, (c.num_patches, c.hidden))
+    elif c.frame_positions:
       self.patch_pos_embedding = self.param("patch_pos_embedding", init, (c.num_frames, c.num_patches, c.hidden))
     else:
       self.frame_embedding = self.param("frame_embedding", init, (c.num_frames, c.hidden))
@@ -246,18 +269,30 @@ class Policy(nn.Module):
     """images uint8 [B, F, H, W, 3], text global ids [B, text_len] (ending in BOS), ego [B, 5] -> [B, P, D]."""
     c = self.config
     dt = jnp.dtype(c.dtype)
-    b, f = images.shape[:2]
+    f = images.shape[1]
     x = images.astype(dt) / 127.5 - 1.0 if images.dtype == jnp.uint8 else images.astype(dt)
+    if c.vision == "conv":
+      stacked = jnp.moveaxis(x, 1, -2).reshape(x.shape[:1] + x.shape[2:4] + (f * x.shape[-1],))  # [B, H, W, F 3]
+      img = self.patch_embed(self.vision_stem(stacked)) + self.patch_pos_embedding.astype(dt)[None]  # [B, N, D]
+    else:
+      img = self._frame_patches(x)
+    ego = ego_state.astype(jnp.float32) / jnp.asarray(c.ego_scale, jnp.float32)
+    ego = self.ego_fc2(nn.gelu(self.ego_fc1(ego.astype(dt)), approximate=True))[:, None]  # [B, 1, D]
+    txt = self.token_embed(text).astype(dt) + self.text_pos_embedding.astype(dt)[None]
+    return jnp.concatenate([img, ego, txt], axis=1)
+
+  def _frame_patches(self, x: jax.Array) -> jax.Array:
+    """Frames [B, F, H, W, 3] in [-1, 1] -> the ViT patch tokens [B, F N, D] with their embeddings."""
+    c = self.config
+    dt = jnp.dtype(c.dtype)
+    b, f = x.shape[:2]
     patches = layers.patchify(x.reshape((b * f,) + x.shape[2:]), c.patch_size)  # [B F, N, P P 3]
     img = self.patch_embed(patches).reshape(b, f, c.num_patches, c.hidden)
     if c.frame_positions:
       img = img + self.patch_pos_embedding.astype(dt)[None]
     else:
       img = img + self.frame_embedding.astype(dt)[None, :, None] + self.patch_pos_embedding.astype(dt)[None, None]
-    ego = ego_state.astype(jnp.float32) / jnp.asarray(c.ego_scale, jnp.float32)
-    ego = self.ego_fc2(nn.gelu(self.ego_fc1(ego.astype(dt)), approximate=True))[:, None]  # [B, 1, D]
-    txt = self.token_embed(text).astype(dt) + self.text_pos_embedding.astype(dt)[None]
-    return jnp.concatenate([img.reshape(b, f * c.num_patches, c.hidden), ego, txt], axis=1)
+    return img.reshape(b, f * c.num_patches, c.hidden)
 
   def embed_targets(self, tokens: jax.Array, positions: jax.Array, symbols: jax.Array | None = None
                     ) -> jax.Array:

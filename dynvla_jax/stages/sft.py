@@ -818,6 +818,9 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
     if tok is None:
       raise ValueError("SFTConfig.encoder_init: expected a stage-1 tokenizer to take the encoder from; "
                        "pass --tokenizer TOKDIR (data.tokenizer_dir), got none")
+    if model_cfg.vision != "patches":
+      raise ValueError("SFTConfig.encoder_init: expected model.vision='patches' (the encoder's patch "
+                       f"embedding and per-frame positions become the policy's), got {model_cfg.vision!r}")
     model_cfg = dataclasses.replace(model_cfg, frame_positions=True)
     encoder = encoder_weights(tok.config, tok_params, model_cfg, config.data.tokenizer_dir)
   cache = config.data.cache_dir or os.path.join(workdir, "data")

@@ -68,6 +68,42 @@ def test_kv_cache_equals_full_recomputation_token_for_token(setup, constrained):
   np.testing.assert_array_equal(np.asarray(a.length), np.asarray(b.length))
 
 
+def test_conv_vision_fuses_the_frames_and_decodes_as_recomputation(setup):
+  vocab, cfg, _, obs, txt = setup
+  conv = dataclasses.replace(cfg, vision="conv")
+  assert conv.prefix_len == cfg.prefix_len - cfg.num_patches  # one token per patch location, not per frame
+  params = policy_lib.init_jit(conv, jax.random.key(0))
+  assert "vision_stem" in params and "frame_embedding" not in params
+  model = policy_lib.Policy(conv)
+  embed = jax.jit(lambda im: model.apply({"params": params}, im, txt, jnp.asarray(obs.ego_state),
+                                         method=policy_lib.Policy.embed_prefix))
+  n = conv.num_patches
+  base = np.asarray(embed(jnp.asarray(obs.images)))
+  assert base.shape == (B, conv.prefix_len, conv.hidden)
+  swapped = np.asarray(embed(jnp.asarray(obs.images[:, ::-1])))
+  assert np.abs(swapped[:, :n] - base[:, :n]).max() > 1e-3  # the frame order reaches every token
+  np.testing.assert_allclose(swapped[:, n:], base[:, n:], atol=1e-6)  # ego and text untouched
+  prev = obs.images.copy()
+  prev[:, 0, :16, :16] = 255 - prev[:, 0, :16, :16]  # O_{t-1} changed in the first patch (16 px) only
+  moved = np.abs(np.asarray(embed(jnp.asarray(prev)))[:, :n] - base[:, :n]).max(axis=(0, 2))
+  assert moved[0] > 1e-3 and moved[n - 1] < 1e-6  # the first token sees it, the far corner does not
+  fns = [jax.jit(lambda p, i, t, e, k, f=f: f(model, p, vocab, i, t, e, k, decoding.DecodeConfig()))
+         for f in (decoding.generate, decoding.generate_recompute)]
+  a, b = (f(params, jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state), jax.random.key(0)) for f in fns)
+  np.testing.assert_array_equal(np.asarray(a.tokens), np.asarray(b.tokens))
+  np.testing.assert_allclose(np.asarray(a.logps), np.asarray(b.logps), atol=1e-4)
+
+
+def test_vision_config_errors(setup):
+  cfg = setup[1]
+  with pytest.raises(ValueError, match="PolicyConfig.vision: expected one of"):
+    dataclasses.replace(cfg, vision="tubelet")
+  with pytest.raises(ValueError, match="PolicyConfig.patch_size: expected a power of two"):
+    policy_lib.PolicyConfig(image_size=(48, 96), patch_size=12, vision="conv")
+  with pytest.raises(ValueError, match="PolicyConfig.frame_positions: expected False for vision='conv'"):
+    dataclasses.replace(cfg, vision="conv", frame_positions=True)
+
+
 def test_teacher_forcing_with_explicit_inputs(setup):
   """``inputs`` replaces targets[:, :-1] as what is fed: the same ids give the same logits; a changed id
   changes only the logits at and after it (causal targets); a wrong shape is a clear error."""

@@ -268,3 +268,6 @@ def test_encoder_init_errors(tmp_path, tok_dir, ds):
   with pytest.raises(ValueError, match=r"does not fit the policy.*'hidden': \(64, 32\).*'mlp_dim': \(128, 64\)"):
     sft.prepare(_cfg(2, cot="none", tokenizer_dir=tok_dir, encoder_init="true"), str(tmp_path / "b"),
                 with_test=False, ds=ds)
+  with pytest.raises(ValueError, match="encoder_init: expected model.vision='patches'.*got 'conv'"):
+    sft.prepare(_cfg(2, cot="none", tokenizer_dir=tok_dir, encoder_init="true", **{"model.vision": "conv"}),
+                str(tmp_path / "c"), with_test=False, ds=ds)
