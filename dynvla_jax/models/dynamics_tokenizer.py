@@ -153,7 +153,7 @@ class TokenizerConfig:
     _check(self.quantizer in ("vq", "fsq"), "quantizer", "'vq' or 'fsq'", self.quantizer)
     _check(self.frame_fusion in FRAME_FUSIONS, "frame_fusion", f"one of {FRAME_FUSIONS}", self.frame_fusion)
     if self.frame_fusion == "conv":
-      _check(self.patch_size >= 2 and self.patch_size & (self.patch_size - 1) == 0, "patch_size",
+      _check(layers.conv_stem_fits(self.patch_size), "patch_size",
              "a power of two >= 2 for frame_fusion='conv' (one stride-2 convolution per halving)",
              self.patch_size)
     if self.quantizer == "fsq":

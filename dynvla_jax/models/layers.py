@@ -50,11 +50,16 @@ class PosEmbed(nn.Module):
     return x + pe.astype(x.dtype)[None]
 
 
+def conv_stem_fits(patch: int) -> bool:
+  """Whether ``ConvStem`` can make patches of this side: a power of two >= 2 (one stride-2 conv per halving)."""
+  return patch >= 2 and patch & (patch - 1) == 0
+
+
 def conv_stem_widths(hidden: int, patch: int) -> tuple[int, ...]:
   """Output widths of ``ConvStem``'s log2(patch) convolutions: doubling up to ``hidden``, at least 8."""
-  n = patch.bit_length() - 1
-  if patch < 2 or 2**n != patch:
+  if not conv_stem_fits(patch):
     raise ValueError(f"ConvStem: expected a power-of-two patch >= 2, got {patch}")
+  n = patch.bit_length() - 1
   return tuple(max(hidden >> (n - 1 - i), 8) for i in range(n))
 
 

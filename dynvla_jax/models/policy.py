@@ -115,7 +115,7 @@ class PolicyConfig:
     _check(self.dtype in ("float32", "bfloat16"), "dtype", "'float32' or 'bfloat16'", self.dtype)
     _check(self.vision in VISIONS, "vision", f"one of {VISIONS}", self.vision)
     if self.vision == "conv":
-      _check(self.patch_size >= 2 and self.patch_size & (self.patch_size - 1) == 0, "patch_size",
+      _check(layers.conv_stem_fits(self.patch_size), "patch_size",
              "a power of two >= 2 for vision='conv' (one stride-2 convolution per halving)", self.patch_size)
       _check(not self.frame_positions, "frame_positions", "False for vision='conv' (the frames are fused "
              "into one token per patch location, there is no per-frame table)", self.frame_positions)
@@ -237,10 +237,9 @@ class Policy(nn.Module):
     c = self.config
     dt = jnp.dtype(c.dtype)
     init = nn.initializers.normal(0.02)
+    self.patch_embed = nn.Dense(c.hidden, dtype=dt, name="patch_embed")  # after a stem: its 1x1 projection
     if c.vision == "conv":
       self.vision_stem = layers.ConvStem(c.hidden, c.patch_size, dtype=dt, name="vision_stem")
-    self.patch_embed = nn.Dense(c.hidden, dtype=dt, name="patch_embed")  # after the stem: its 1x1 projection
-    if c.vision == "conv":
       self.patch_pos_embedding = self.param("patch_pos_embedding", init, (c.num_patches, c.hidden))
     elif c.frame_positions:
       self.patch_pos_embedding = self.param("patch_pos_embedding", init, (c.num_frames, c.num_patches, c.hidden))
