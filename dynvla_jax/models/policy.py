@@ -96,6 +96,9 @@ class PolicyConfig:
   # through ``layers.ConvStem``'s log2(P) stride-2 3x3 convolutions, N tokens that each see every
   # frame's pixels around their patch (the tokenizer's ``frame_fusion="conv"``).
   vision: str = "patches"
+  # An auxiliary head on the final BOS state with this many logits (0: none). It trains the trunk on a
+  # side target (``stages.sft``'s BEV occupancy, ``SFTLossConfig.aux_bev``) and is never decoded.
+  aux_outputs: int = 0
   fast_offset: int = 0  # global id of FAST id 0
   fast_symbols: tuple[int, ...] = ()  # symbols held by each FAST id
   num_symbols: int = 0  # symbols of one trajectory
@@ -108,6 +111,8 @@ class PolicyConfig:
               "num_heads", "mlp_dim"):
       v = getattr(self, f)
       _check(isinstance(v, int) and v >= 1, f, "an int >= 1", v)
+    _check(isinstance(self.aux_outputs, int) and self.aux_outputs >= 0, "aux_outputs", "an int >= 0",
+           self.aux_outputs)
     _check(self.hidden % self.num_heads == 0, "num_heads", f"a divisor of hidden={self.hidden}",
            self.num_heads)
     _check(len(self.ego_scale) == self.ego_state_dim and all(s > 0 for s in self.ego_scale), "ego_scale",
@@ -262,6 +267,8 @@ class Policy(nn.Module):
     self.blocks = [block(c.num_heads, c.mlp_dim, dtype=dt, name=f"block{i}") for i in range(c.depth)]
     self.ln_final = nn.LayerNorm(dtype=dt, name="ln_final")
     self.head = nn.Dense(c.vocab_size, dtype=dt, name="head")
+    if c.aux_outputs:
+      self.aux_head = nn.Dense(c.aux_outputs, dtype=dt, name="aux_head")
 
   # Embeddings --------------------------------------------------------------------------------------
   def embed_prefix(self, images: jax.Array, text: jax.Array, ego_state: jax.Array) -> jax.Array:
@@ -317,8 +324,12 @@ class Policy(nn.Module):
     return self.head(self.ln_final(h)).astype(jnp.float32)
 
   # Teacher forcing ---------------------------------------------------------------------------------
+  def aux_logits(self, bos: jax.Array) -> jax.Array:
+    """The auxiliary head on the final BOS state [B, D] -> float32 [B, aux_outputs]."""
+    return self.aux_head(self.ln_final(bos)).astype(jnp.float32)
+
   def __call__(self, images: jax.Array, text: jax.Array, ego_state: jax.Array, targets: jax.Array,
-               inputs: jax.Array | None = None) -> jax.Array:
+               inputs: jax.Array | None = None, with_aux: bool = False) -> Any:
     """Logits [R, L, V] (float32) predicting ``targets`` [R, L] from the prefix and targets[:, :-1].
 
     The context (``images``, ``text``, ``ego_state``) has B rows and ``targets`` R = B G rows, b-major:
@@ -330,7 +341,8 @@ class Policy(nn.Module):
     the target rows attend to their context's prefix keys and causally to themselves
     (``decode_targets``): the same prefix-LM, without repeating the prefix for every row of a group.
     Either way the last layer keeps only the queries from BOS on (the BOS output is the one prefix
-    output a logit reads).
+    output a logit reads). ``with_aux`` (a policy with ``aux_outputs``): return (logits, the auxiliary
+    head's logits [B, aux_outputs] on the BOS output).
     """
     c = self.config
     b, (r, length) = images.shape[0], targets.shape
@@ -346,8 +358,16 @@ class Policy(nn.Module):
       mask = prefix_lm_mask(p, x.shape[1])[None]
       for i, blk in enumerate(self.blocks):
         x, _ = blk(x, mask, None, None, p - 1 if i == len(self.blocks) - 1 else 0)
-      return self._logits(x)
-    return self.decode_targets(self.encode_prefix(images, text, ego_state), inputs)
+      logits, bos = self._logits(x), x[:, 0]
+    else:
+      prefix = self.encode_prefix(images, text, ego_state)
+      logits, bos = self.decode_targets(prefix, inputs), prefix[0][:, 0]
+    if with_aux or (c.aux_outputs and self.is_initializing()):
+      if not c.aux_outputs:
+        raise ValueError("Policy: with_aux=True needs a policy with aux_outputs >= 1, got aux_outputs=0")
+      aux = self.aux_logits(bos)
+      return (logits, aux) if with_aux else logits
+    return logits
 
   def encode_prefix(self, images: jax.Array, text: jax.Array, ego_state: jax.Array
                     ) -> tuple[jax.Array, Cache]:

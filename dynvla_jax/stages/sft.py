@@ -34,6 +34,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from flax import struct
 from tqdm import tqdm
 
@@ -107,6 +108,14 @@ class SFTLossConfig:
   # 76.3 / 77.5 from the preset's uniform P = 0.5, and after RFT (seeds 1 / 2) 80.1 / 78.4 against
   # 81.5 / 82.1: no preset uses it (README).
   cot_input_source: str = "uniform"
+  # Auxiliary BEV occupancy (not in the paper): a head on the final BOS state predicts, for each of the
+  # first ``aux_bev_frames`` BEV frames (BEV_t, BEV_{t+1}, ..), which cells of an aux_bev_grid x
+  # aux_bev_grid grid hold an object (vehicle, pedestrian / cyclist, static), with a sigmoid
+  # cross-entropy of this weight (mean over cells). The trunk then has to read the other agents and
+  # their motion out of the frames, the hazards that the action tokens must react to. 0 = off.
+  aux_bev: float = 0.0
+  aux_bev_grid: int = 16
+  aux_bev_frames: int = 3
 
   def __post_init__(self):
     if self.act <= 0:
@@ -117,6 +126,11 @@ class SFTLossConfig:
     if not 0.0 <= self.cot_input_noise <= 1.0:
       raise ValueError(f"SFTLossConfig.cot_input_noise: expected a probability in [0, 1], got "
                        f"{self.cot_input_noise!r}")
+    if not self.aux_bev >= 0:
+      raise ValueError(f"SFTLossConfig.aux_bev: expected a weight >= 0, got {self.aux_bev!r}")
+    if self.aux_bev_grid < 1 or self.aux_bev_frames < 1:
+      raise ValueError(f"SFTLossConfig: expected aux_bev_grid >= 1 and aux_bev_frames >= 1, got "
+                       f"{(self.aux_bev_grid, self.aux_bev_frames)}")
     if self.cot_input_source not in COT_INPUT_SOURCES:
       raise ValueError(f"SFTLossConfig.cot_input_source: expected one of {COT_INPUT_SOURCES}, got "
                        f"{self.cot_input_source!r}")
@@ -192,6 +206,11 @@ class SFTConfig:
     if self.model.image_size != (w.image_height, w.image_width):
       raise ValueError(f"SFTConfig.model.image_size: expected {(w.image_height, w.image_width)} of world "
                        f"preset {self.data.world_preset!r}, got {self.model.image_size}")
+    if self.loss.aux_bev > 0 and (w.bev_height % self.loss.aux_bev_grid or w.bev_width % self.loss.aux_bev_grid
+                                  or self.loss.aux_bev_frames > w.k_max + 1):
+      raise ValueError(f"SFTConfig.loss: expected aux_bev_grid a divisor of the BEV size ({w.bev_height}, "
+                       f"{w.bev_width}) and aux_bev_frames <= {w.k_max + 1} BEV frames of world preset "
+                       f"{self.data.world_preset!r}, got {(self.loss.aux_bev_grid, self.loss.aux_bev_frames)}")
     if self.loss.act_smoothing > 0 and self.fast.bpe and not self.data.fast_dir:
       raise ValueError(f"SFTConfig.loss.act_smoothing={self.loss.act_smoothing}: expected fast.bpe=False "
                        f"(ordinal soft targets need one rounded DCT coefficient per action id), got fast.bpe=True")
@@ -255,9 +274,14 @@ def _small() -> SFTConfig:
   # deviation of 0.2. Measured (df645a1 tokenizer, seeds 0 / 1 / 2, Dynamics CoT): SFT 76.2 / 76.9 /
   # 77.3 against 75.3 / 75.5 / 77.8, and after 400 RFT steps (DynVLA) 81.1 / 81.6 / 81.6 against 79.6 /
   # 79.3 / 79.9 (paired +1.8 +- 0.4, ahead in 3 of 3).
+  # Auxiliary BEV occupancy, weight 3 (not in the paper): the BOS state also predicts which 3 m cells of
+  # BEV_t .. BEV_{t+2} hold an object, so the trunk learns to read the other agents out of the frames.
+  # Measured (2026-12-22, Dynamics CoT, seeds 0 / 1 / 2): PDMS 77.7 / 76.7 / 77.8 against 76.3 / 76.3 /
+  # 77.5 without it (`emergency_brake` 33.1 / 26.1 / 36.8 against 25.8 / 23.7 / 33.4); weight 10: 76.7
+  # (seed 0). No CoT, seed 0: 77.3 against 78.2. RFT on the seed-0 Dynamics-CoT run: 80.5 against 80.0.
   return SFTConfig(model=_model("small", "S", ego_scale=SMALL_EGO_SCALE),
                    fast=fast.get_config("small", scale=5.0, bpe=False),
-                   data=SFTDataConfig(world_preset="small"), loss=SFTLossConfig(cot_input_noise=0.5),
+                   data=SFTDataConfig(world_preset="small"), loss=SFTLossConfig(cot_input_noise=0.5, aux_bev=3.0),
                    optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
                    loop=config_lib.LoopConfig(steps=1500, batch_size=16, log_every=50, ckpt_every=500))
 
@@ -391,6 +415,7 @@ class SFTData:
   dynamics: np.ndarray  # int32 [N, k_max * 8] D_t .. D_{t+k_max-1} (zeros without a tokenizer)
   actions: np.ndarray  # int32 [N, 8 * D] FAST ids, -1 padded
   num_actions: np.ndarray  # int32 [N]
+  aux: np.ndarray | None = None  # uint8 [N, A] the auxiliary BEV occupancy targets (loss.aux_bev > 0)
 
   def __len__(self) -> int:
     return self.images.shape[0]
@@ -422,6 +447,37 @@ def _cot_tokens(cfg: SFTConfig, samples: Any, tok: dt.Tokenizer | None, tok_para
   if cfg.cot == "bev":
     return cot_lib.bev_tokens(np.asarray(samples.bev)[:, 1], cfg.bev_grid)  # BEV_{t+1}
   return _encode_dynamics(tok, tok_params, images, images.shape[1] - 2)
+
+
+def bev_occupancy(bev: np.ndarray, grid: int, frames: int) -> np.ndarray:
+  """uint8 [N, frames * grid * grid]: whether each cell of BEV_t .. BEV_{t+frames-1} ([N, G, Hb, Wb]
+  class maps) holds an object pixel (``cot.OBJECT_CLASSES``); frames major, then row-major cells."""
+  bev = np.asarray(bev)[:, :frames]
+  n, f, h, w = bev.shape
+  obj = np.isin(bev, np.asarray(cot_lib.OBJECT_CLASSES))
+  cells = obj.reshape(n, f, grid, h // grid, grid, w // grid).any(axis=(3, 5))
+  return cells.reshape(n, f * grid * grid).astype(np.uint8)
+
+
+def build_aux(cfg: SFTConfig, split: str, size: int, cache_dir: str, samples: Any = None,
+              ds: dataset.DrivingDataset | None = None) -> np.ndarray:
+  """The auxiliary BEV occupancy targets of the first ``size`` samples of ``split``, cached on their own
+  (keyed by the data source, split, size, grid and frames) so that the main SFT cache stays valid."""
+  ds = ds or world_dataset(cfg)
+  source = ds.cfg.to_dict() if hasattr(ds, "cfg") else {"dataset": type(ds).__name__,
+                                                           "root": getattr(ds, "root", None)}
+  key = json.dumps({"world": source, "split": split, "size": size, "grid": cfg.loss.aux_bev_grid,
+                    "frames": cfg.loss.aux_bev_frames}, sort_keys=True, default=str)
+  path = os.path.join(cache_dir, f"aux_{split}_{size}_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
+  if os.path.exists(path):
+    with np.load(path) as z:
+      return z["aux"]
+  if samples is None:
+    samples = load_samples(ds, split, size)
+  aux = bev_occupancy(np.asarray(samples.bev), cfg.loss.aux_bev_grid, cfg.loss.aux_bev_frames)
+  os.makedirs(cache_dir, exist_ok=True)
+  files.atomic_write(path, lambda f: np.savez(f, aux=aux))
+  return aux
 
 
 def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None, tok_params: Any,
@@ -464,7 +520,8 @@ def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None,
     # write into one file.
     files.atomic_write(path, lambda f: np.savez(f, **arrays))
   ids, lengths = fast_tok.encode_batch(arrays["trajectory"].astype(np.float64))
-  return SFTData(**arrays, actions=ids, num_actions=lengths)
+  aux = build_aux(cfg, split, size, cache_dir, samples, ds) if cfg.loss.aux_bev > 0 else None
+  return SFTData(**arrays, actions=ids, num_actions=lengths, aux=aux)
 
 
 def world_dataset(cfg: SFTConfig) -> dataset.WorldDataset:
@@ -503,13 +560,15 @@ class SFTBatch:
   ego_state: Any  # float32 [B, 5]
   targets: Any  # int32 [B, L]
   segments: Any  # int8 [B, L] 0 pad, 1 dynamics, 2 actions
+  aux: Any = None  # uint8 [B, A] auxiliary BEV occupancy targets (None without loss.aux_bev)
 
 
 def make_batch(data: SFTData, idx: np.ndarray, vocab: vocab_lib.Vocab) -> SFTBatch:
   y, seg = vocab.targets(data.dynamics[idx], data.actions[idx], data.num_actions[idx])
   words = data.instruction[idx] + vocab.word_offset
   txt = np.concatenate([words, np.full((len(idx), 1), vocab_lib.BOS, np.int32)], axis=1).astype(np.int32)
-  return SFTBatch(images=data.images[idx], text=txt, ego_state=data.ego_state[idx], targets=y, segments=seg)
+  return SFTBatch(images=data.images[idx], text=txt, ego_state=data.ego_state[idx], targets=y, segments=seg,
+                  aux=None if data.aux is None else data.aux[idx])
 
 
 def train_indices(n: int, step: int, batch_size: int, seed: int) -> np.ndarray:
@@ -609,20 +668,29 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
     return module.decode_targets(prefix, corrupt_cot_inputs(batch.targets, batch.segments, *windows,
                                                             noise, rng, first))
 
+  with_aux = cfg.loss.aux_bev > 0
+
   def loss_fn(params, extra, batch: SFTBatch, rng):
     del extra
     if noise > 0 and cfg.loss.cot_input_source == "model":
+      if with_aux:
+        raise ValueError("SFTLossConfig: aux_bev > 0 with cot_input_source='model' is not supported")
       logits = model.apply({"params": params}, batch, rng, method=fed_from_model)
     else:
       inputs = (corrupt_cot_inputs(batch.targets, batch.segments, *windows, noise, rng) if noise > 0
                 else None)
       logits = model.apply({"params": params}, batch.images, batch.text, batch.ego_state, batch.targets,
-                           inputs)
+                           inputs, with_aux=with_aux)
+    if with_aux:
+      logits, aux = logits
     m = segment_losses(logits, batch.targets, batch.segments, soft)
     loss = m["loss/dyn"] + cfg.loss.act * m["loss/act"] if cfg.k else cfg.loss.act * m["loss/act"]
+    if with_aux:
+      m["loss/aux"] = jnp.mean(optax.sigmoid_binary_cross_entropy(aux, batch.aux.astype(jnp.float32)))
+      loss = loss + cfg.loss.aux_bev * m["loss/aux"]
     return loss, {"metrics": m}
 
-  terms = ("loss/dyn", "loss/act") if cfg.k else ("loss/act",)
+  terms = (("loss/dyn", "loss/act") if cfg.k else ("loss/act",)) + (("loss/aux",) if with_aux else ())
   n = len(data)
   return loop.Task(init=init, init_batch=None if encoder is None else (lambda: encoder), loss=loss_fn,
                    batch=lambda s: make_batch(data, train_indices(n, s, cfg.loop.batch_size, cfg.loop.seed),
@@ -630,7 +698,7 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
                    local_batch=lambda s, rows: make_batch(
                        data, train_indices(n, s, cfg.loop.batch_size, cfg.loop.seed)[rows], vocab),
                    loss_terms=terms, progress_keys=("loss",) + terms + tuple(
-                       f"acc/{t.split('/')[1]}" for t in terms), assets=assets)
+                       f"acc/{t.split('/')[1]}" for t in terms if t != "loss/aux"), assets=assets)
 
 
 # Loading a trained policy ---------------------------------------------------------------------------
@@ -799,8 +867,10 @@ def eval_keys(config: Any) -> tuple[str, ...]:
 
 def inert_keys(config: SFTConfig) -> tuple[str, ...]:
   """Fields that cannot change this config's training: the CoT input noise (and its source) of a run
-  without a CoT (so a finished ``--cot none`` run is reused when only those change)."""
-  return ("loss.cot_input_noise", "loss.cot_input_source") if config.k == 0 else ()
+  without a CoT, the auxiliary BEV target's grid and frames without its loss (so a finished run is
+  reused when only those change)."""
+  noise = ("loss.cot_input_noise", "loss.cot_input_source") if config.k == 0 else ()
+  return noise + (("loss.aux_bev_grid", "loss.aux_bev_frames") if config.loss.aux_bev == 0 else ())
 
 
 def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
@@ -836,6 +906,8 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
                      test_samples, ds) if with_test else None
   vocab = vocab_lib.Vocab.create(config.cot_layout(tok_ident), fast_tok, len(text.WORDS), config.k)
   model_cfg = dataclasses.replace(model_cfg, vocab_size=vocab.size, max_len=vocab.max_len)
+  if config.loss.aux_bev > 0:
+    model_cfg = dataclasses.replace(model_cfg, aux_outputs=train.aux.shape[1])
   if model_cfg.symbol_position:
     model_cfg = dataclasses.replace(model_cfg, fast_offset=vocab.action_offset, fast_symbols=vocab.action_symbols,
                                     num_symbols=vocab.num_symbols)

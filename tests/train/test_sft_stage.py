@@ -195,7 +195,10 @@ def test_cot_input_source_is_checked_and_inert_without_a_cot():
   with pytest.raises(ValueError, match=r"cot_input_source: expected one of \('uniform', 'model'\)"):
     _cfg(2, **{"loss.cot_input_source": "oracle"})
   assert "loss.cot_input_source" in sft.inert_keys(_cfg(2, cot="none"))
-  assert not sft.inert_keys(_cfg(2, cot="dynamics", horizon="2"))
+  assert not {"loss.cot_input_noise", "loss.cot_input_source"} & set(sft.inert_keys(_cfg(2, cot="dynamics", horizon="2")))
+  # The auxiliary BEV target's grid and frames are inert without its loss, and only then.
+  assert "loss.aux_bev_grid" in sft.inert_keys(_cfg(2, cot="dynamics", horizon="2"))
+  assert not sft.inert_keys(_cfg(2, cot="dynamics", horizon="2", **{"loss.aux_bev": "1.0"}))
 
 
 def test_act_smoothing_config_errors():
@@ -271,3 +274,60 @@ def test_encoder_init_errors(tmp_path, tok_dir, ds):
   with pytest.raises(ValueError, match="encoder_init: expected model.vision='patches'.*got 'conv'"):
     sft.prepare(_cfg(2, cot="none", tokenizer_dir=tok_dir, encoder_init="true", **{"model.vision": "conv"}),
                 str(tmp_path / "c"), with_test=False, ds=ds)
+
+
+def test_bev_occupancy_marks_the_cells_that_hold_an_object():
+  bev = np.zeros((1, 3, 8, 8), np.uint8)  # non_drivable everywhere
+  bev[0, :, :, 2:6] = 1  # a drivable band: never an object
+  bev[0, 0, 5, 2] = 3  # a vehicle pixel in frame 0, cell (2, 1) of a 4 x 4 grid
+  bev[0, 1, 0, 7] = 4  # a pedestrian pixel in frame 1, cell (0, 3)
+  bev[0, 1, 7, 7] = 2  # a lane marking: not an object
+  out = sft.bev_occupancy(bev, grid=4, frames=2)  # frame 2 left out
+  assert out.shape == (1, 2 * 16) and out.dtype == np.uint8
+  assert np.flatnonzero(out[0]).tolist() == [2 * 4 + 1, 16 + 3]
+
+
+def test_aux_bev_head_trains_on_the_frames_and_leaves_the_token_logits_alone(tmp_path, ds):
+  wd = str(tmp_path / "aux")
+  aux = {"loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2"}
+  cfg = _cfg(2, cot="none", **aux)
+  loop.prepare_workdir(wd, cfg)
+  ctx = sft.prepare(cfg, wd, with_test=False, ds=ds)
+  samples = sft.load_samples(ds, "train", 32)
+  np.testing.assert_array_equal(ctx["train"].aux, sft.bev_occupancy(np.asarray(samples.bev), 8, 2))
+  assert ctx["model"].aux_outputs == 2 * 64 and ctx["train"].aux.any()
+  task = sft.make_task(cfg, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"])
+  params, extra = jax.jit(task.init)(jax.random.key(0))
+  batch = task.batch(0)
+  model = policy_lib.Policy(ctx["model"])
+  args = (batch.images, batch.text, batch.ego_state, batch.targets)
+  logits, aux_logits = model.apply({"params": params}, *args, with_aux=True)
+  np.testing.assert_array_equal(logits, model.apply({"params": params}, *args))
+  assert aux_logits.shape == (8, 2 * 64)
+  # The weighted sigmoid cross-entropy is part of the loss, and its gradient reaches the patch embedding.
+  loss, aux_out = task.loss(params, extra, batch, jax.random.key(1))
+  m = aux_out["metrics"]
+  np.testing.assert_allclose(loss, m["loss/act"] + 2.0 * m["loss/aux"], rtol=1e-6)
+  only_aux = lambda p: task.loss(p, extra, batch, jax.random.key(1))[1]["metrics"]["loss/aux"]  # noqa: E731
+  g = jax.grad(only_aux)(params)
+  assert float(jnp.abs(g["patch_embed"]["kernel"]).max()) > 0 and float(jnp.abs(g["head"]["kernel"]).max()) == 0
+  # End to end: the term is logged, the saved policy keeps the head, and its plans decode as usual.
+  s = sft.main(cfg, wd, ds=ds)
+  assert np.isfinite(s["overall"]["pdms"])
+  rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
+  assert all(np.isfinite(r["loss/aux"]) for r in rows)
+  planner, _ = sft.load(wd)
+  assert planner.config.aux_outputs == 128 and "aux_head" in planner.params
+
+
+def test_aux_bev_config_errors():
+  with pytest.raises(ValueError, match="aux_bev: expected a weight >= 0"):
+    _cfg(2, **{"loss.aux_bev": "-1"})
+  with pytest.raises(ValueError, match=r"aux_bev_grid a divisor of the BEV size \(32, 32\)"):
+    _cfg(2, **{"loss.aux_bev": "1", "loss.aux_bev_grid": "5"})
+  with pytest.raises(ValueError, match=r"aux_bev_frames <= 5 BEV frames"):
+    _cfg(2, **{"loss.aux_bev": "1", "loss.aux_bev_frames": "6"})
+  with pytest.raises(ValueError, match="with_aux=True needs a policy with aux_outputs"):
+    cfg = policy_lib.PolicyConfig(image_size=(32, 64), patch_size=8, hidden=32, depth=1, num_heads=2,
+                                  mlp_dim=64, vocab_size=64, max_len=8)
+    policy_lib.Policy(cfg).init(jax.random.key(0), *policy_lib.dummy_inputs(cfg), with_aux=True)
