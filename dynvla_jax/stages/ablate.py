@@ -265,6 +265,9 @@ def seed_runs(ctx: pipeline.Context, seed: int) -> dict[str, tuple[str, Any]]:
     sft_cfg = config_lib.override(pipeline.sft_config(ctx, cot), {"loop.seed": seed})
     sft_path = place(f"sft_{cot}", sft_cfg)
     rft_cfg = config_lib.override(pipeline.rft_config(ctx, cot), {"loop.seed": seed, "data.sft_dir": sft_path})
+    # Resolved for its policy as ``rft.main`` records it (the rollout temperature without CoT), so that a
+    # finished pipeline run of seed 0 is recognised and reused rather than trained again under ablations/.
+    rft_cfg = dataclasses.replace(rft_cfg, grpo=rft_cfg.grpo.for_policy(sft_cfg.k))
     out[f"sft_{cot}"] = (sft_path, sft_cfg)
     out[f"rft_{cot}"] = (place(f"rft_{cot}", rft_cfg), rft_cfg)
   mlp_cfg = config_lib.override(pipeline.ego_mlp_config(ctx), {"loop.seed": seed})

@@ -1,12 +1,14 @@
 """The pipeline runner (skip finished stages, resume a failed one, rerun on a changed config), its
 override parsing and time estimate, and the report's tables and findings on hand-made rows."""
 
+import dataclasses
 import json
 import os
 
 import pytest
 
 from dynvla_jax.stages import evaluate, pipeline, report
+from dynvla_jax.train import config as config_lib
 
 
 def _fake_stages(calls, fail=(), knob=None):
@@ -272,6 +274,24 @@ def test_seeds_study_places_runs_and_summarises_the_orderings_over_seeds(tmp_pat
   assert one["sft_dynamics"][0] == str(tmp_path / "ablations" / "seeds" / "sft_dynamics_seed1")
   assert one["sft_dynamics"][1].loop.seed == 1 and one["ego_mlp"][1].loop.seed == 1
   assert one["rft_dynamics"][1].data.sft_dir == one["sft_dynamics"][0] and one["rft_dynamics"][1].loop.seed == 1
+  # A finished pipeline RFT run records its config resolved for its policy (``rft.main``: the rollout
+  # temperature without CoT); seed 0 finds it there instead of training it again under ablations/.
+  ctx2 = pipeline.Context("tiny", str(tmp_path / "o"), pipeline.parse_overrides(["rft.grpo.temperature_without_cot=2.0"]))
+
+  def finish(d, cfg):
+    config_lib.save(cfg, d)
+    with open(os.path.join(d, "summary.json"), "w") as f:
+      json.dump({"overall": {"pdms": 0.8}}, f)
+
+  for cot in ("none", "dynamics"):
+    sft_cfg = pipeline.sft_config(ctx2, cot)
+    finish(ctx2.path(f"sft_{cot}"), sft_cfg)
+    rft_cfg = config_lib.override(pipeline.rft_config(ctx2, cot), {"data.sft_dir": ctx2.path(f"sft_{cot}")})
+    finish(ctx2.path(f"rft_{cot}"), dataclasses.replace(rft_cfg, grpo=rft_cfg.grpo.for_policy(sft_cfg.k)))
+  placed = ablate.seed_runs(ctx2, 0)
+  for m in ("sft_none", "sft_dynamics", "rft_none", "rft_dynamics"):
+    assert placed[m][0] == ctx2.path(m), m
+  assert placed["rft_none"][1].grpo.temperature == 2.0 and placed["rft_dynamics"][1].grpo.temperature == 1.0
   with pytest.raises(ValueError, match="--seeds"):
     ablate.seed_runs(ctx, -1)
   with pytest.raises(ValueError, match="--seeds"):
