@@ -102,7 +102,8 @@ def test_without_cot_needs_no_tokenizer(tmp_path, ds):
   ordinal soft action targets (which need it) and the FAST symbol-position option (the vocabulary's tables
   reach the saved policy). The dynamics test and the RFT tests' SFT run keep BPE."""
   wd = str(tmp_path / "none")
-  opts = {"model.symbol_position": "true", "fast.bpe": "false", "loss.act_smoothing": "1.0"}
+  opts = {"model.symbol_position": "true", "fast.bpe": "false", "loss.act_smoothing": "1.0",
+          "loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2"}
   s = sft.main(_cfg(2, cot="none", **opts), wd, ds=ds)
   assert s["cot"] == "none" and s["horizon"] == 0 and "dynamics_accuracy" not in s
   with pytest.raises(ValueError, match="expected a Dynamics-CoT policy"):
@@ -119,6 +120,9 @@ def test_without_cot_needs_no_tokenizer(tmp_path, ds):
   assert c.num_symbols == v.num_symbols and "symbol_embedding" in planner.params
   rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
   assert "loss/dyn" in rows[0] and rows[0]["loss/dyn"] == 0.0  # no dynamics segment to learn
+  # The auxiliary BEV term is logged, and the saved policy keeps its head (never decoded).
+  assert all(np.isfinite(r["loss/aux"]) for r in rows)
+  assert c.aux_outputs == 2 * 64 and "aux_head" in planner.params
   # Without a CoT the CoT input noise changes nothing, so the finished run is reused, not refused.
   again = sft.main(_cfg(2, cot="none", **opts, **{"loss.cot_input_noise": "0.5"}), wd, ds=ds)
   assert again["training"]["resumed_from"] == 2 and again["overall"] == s["overall"]
@@ -289,9 +293,7 @@ def test_bev_occupancy_marks_the_cells_that_hold_an_object():
 
 def test_aux_bev_head_trains_on_the_frames_and_leaves_the_token_logits_alone(tmp_path, ds):
   wd = str(tmp_path / "aux")
-  aux = {"loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2"}
-  cfg = _cfg(2, cot="none", **aux)
-  loop.prepare_workdir(wd, cfg)
+  cfg = _cfg(2, cot="none", **{"loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2"})
   ctx = sft.prepare(cfg, wd, with_test=False, ds=ds)
   samples = sft.load_samples(ds, "train", 32)
   np.testing.assert_array_equal(ctx["train"].aux, sft.bev_occupancy(np.asarray(samples.bev), 8, 2))
@@ -301,23 +303,16 @@ def test_aux_bev_head_trains_on_the_frames_and_leaves_the_token_logits_alone(tmp
   batch = task.batch(0)
   model = policy_lib.Policy(ctx["model"])
   args = (batch.images, batch.text, batch.ego_state, batch.targets)
-  logits, aux_logits = model.apply({"params": params}, *args, with_aux=True)
-  np.testing.assert_array_equal(logits, model.apply({"params": params}, *args))
+  logits, aux_logits = jax.jit(lambda p: model.apply({"params": p}, *args, with_aux=True))(params)
+  np.testing.assert_array_equal(logits, jax.jit(lambda p: model.apply({"params": p}, *args))(params))
   assert aux_logits.shape == (8, 2 * 64)
   # The weighted sigmoid cross-entropy is part of the loss, and its gradient reaches the patch embedding.
-  loss, aux_out = task.loss(params, extra, batch, jax.random.key(1))
-  m = aux_out["metrics"]
+  metrics_of = jax.jit(lambda p: task.loss(p, extra, batch, jax.random.key(1)))
+  loss, out = metrics_of(params)
+  m = out["metrics"]
   np.testing.assert_allclose(loss, m["loss/act"] + 2.0 * m["loss/aux"], rtol=1e-6)
-  only_aux = lambda p: task.loss(p, extra, batch, jax.random.key(1))[1]["metrics"]["loss/aux"]  # noqa: E731
-  g = jax.grad(only_aux)(params)
+  g = jax.jit(jax.grad(lambda p: task.loss(p, extra, batch, jax.random.key(1))[1]["metrics"]["loss/aux"]))(params)
   assert float(jnp.abs(g["patch_embed"]["kernel"]).max()) > 0 and float(jnp.abs(g["head"]["kernel"]).max()) == 0
-  # End to end: the term is logged, the saved policy keeps the head, and its plans decode as usual.
-  s = sft.main(cfg, wd, ds=ds)
-  assert np.isfinite(s["overall"]["pdms"])
-  rows = metrics.read(os.path.join(wd, metrics.METRICS_FILE))
-  assert all(np.isfinite(r["loss/aux"]) for r in rows)
-  planner, _ = sft.load(wd)
-  assert planner.config.aux_outputs == 128 and "aux_head" in planner.params
 
 
 def test_aux_bev_config_errors():
@@ -330,4 +325,5 @@ def test_aux_bev_config_errors():
   with pytest.raises(ValueError, match="with_aux=True needs a policy with aux_outputs"):
     cfg = policy_lib.PolicyConfig(image_size=(32, 64), patch_size=8, hidden=32, depth=1, num_heads=2,
                                   mlp_dim=64, vocab_size=64, max_len=8)
-    policy_lib.Policy(cfg).init(jax.random.key(0), *policy_lib.dummy_inputs(cfg), with_aux=True)
+    jax.eval_shape(lambda: policy_lib.Policy(cfg).init(jax.random.key(0), *policy_lib.dummy_inputs(cfg),
+                                                       with_aux=True))
