@@ -211,6 +211,9 @@ class SFTConfig:
       raise ValueError(f"SFTConfig.loss: expected aux_bev_grid a divisor of the BEV size ({w.bev_height}, "
                        f"{w.bev_width}) and aux_bev_frames <= {w.k_max + 1} BEV frames of world preset "
                        f"{self.data.world_preset!r}, got {(self.loss.aux_bev_grid, self.loss.aux_bev_frames)}")
+    if self.k and self.loss.aux_bev > 0 and self.loss.cot_input_noise > 0 and self.loss.cot_input_source == "model":
+      raise ValueError("SFTConfig.loss: aux_bev > 0 is not supported with cot_input_source='model' (the "
+                       "model-fed pass has no auxiliary head); expected cot_input_source='uniform' or aux_bev=0")
     if self.loss.act_smoothing > 0 and self.fast.bpe and not self.data.fast_dir:
       raise ValueError(f"SFTConfig.loss.act_smoothing={self.loss.act_smoothing}: expected fast.bpe=False "
                        f"(ordinal soft targets need one rounded DCT coefficient per action id), got fast.bpe=True")
@@ -678,9 +681,7 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
 
   def loss_fn(params, extra, batch: SFTBatch, rng):
     del extra
-    if noise > 0 and cfg.loss.cot_input_source == "model":
-      if with_aux:
-        raise ValueError("SFTLossConfig: aux_bev > 0 with cot_input_source='model' is not supported")
+    if noise > 0 and cfg.loss.cot_input_source == "model":  # without aux (SFTConfig refuses both)
       logits = model.apply({"params": params}, batch, rng, method=fed_from_model)
     else:
       inputs = (corrupt_cot_inputs(batch.targets, batch.segments, *windows, noise, rng) if noise > 0

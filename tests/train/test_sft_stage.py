@@ -322,6 +322,9 @@ def test_aux_bev_config_errors():
     _cfg(2, **{"loss.aux_bev": "1", "loss.aux_bev_grid": "5"})
   with pytest.raises(ValueError, match=r"aux_bev_frames <= 5 BEV frames"):
     _cfg(2, **{"loss.aux_bev": "1", "loss.aux_bev_frames": "6"})
+  with pytest.raises(ValueError, match="aux_bev > 0 is not supported with cot_input_source='model'"):
+    _cfg(2, cot="dynamics", horizon="1", **NOISE, **{"loss.aux_bev": "1"})
+  _cfg(2, cot="none", **NOISE, **{"loss.aux_bev": "1"})  # without a CoT the noise (and its source) is inert
   with pytest.raises(ValueError, match="with_aux=True needs a policy with aux_outputs"):
     cfg = policy_lib.PolicyConfig(image_size=(32, 64), patch_size=8, hidden=32, depth=1, num_heads=2,
                                   mlp_dim=64, vocab_size=64, max_len=8)
