@@ -54,7 +54,6 @@ from dynvla_jax.train import loop
 from dynvla_jax.train import metrics as metrics_lib
 from dynvla_jax.world import config as wconfig
 from dynvla_jax.world import dataset
-from dynvla_jax.world import schema
 from dynvla_jax.world import text
 
 # "meta" (speed intent x direction text tokens) and "bev" (the future BEV as a grid of class tokens) are
@@ -117,12 +116,6 @@ class SFTLossConfig:
   aux_bev: float = 0.0
   aux_bev_grid: int = 16
   aux_bev_frames: int = 3
-  # Auxiliary visible cues (not in the paper): the same head also predicts, with a sigmoid cross-entropy
-  # of this weight (mean over the cues), what the camera shows of the other agents' and the light's
-  # intent at t (``CUES``): a vehicle ahead in the ego corridor with its brake lamps lit, an agent nearby
-  # indicating left / right, the ego's traffic-light state. The BEV holds none of these, yet they decide
-  # the speed in `emergency_brake`, `cut_in` and `traffic_light`. 0 = off.
-  aux_cues: float = 0.0
 
   def __post_init__(self):
     if self.act <= 0:
@@ -135,23 +128,12 @@ class SFTLossConfig:
                        f"{self.cot_input_noise!r}")
     if not self.aux_bev >= 0:
       raise ValueError(f"SFTLossConfig.aux_bev: expected a weight >= 0, got {self.aux_bev!r}")
-    if not self.aux_cues >= 0:
-      raise ValueError(f"SFTLossConfig.aux_cues: expected a weight >= 0, got {self.aux_cues!r}")
     if self.aux_bev_grid < 1 or self.aux_bev_frames < 1:
       raise ValueError(f"SFTLossConfig: expected aux_bev_grid >= 1 and aux_bev_frames >= 1, got "
                        f"{(self.aux_bev_grid, self.aux_bev_frames)}")
     if self.cot_input_source not in COT_INPUT_SOURCES:
       raise ValueError(f"SFTLossConfig.cot_input_source: expected one of {COT_INPUT_SOURCES}, got "
                        f"{self.cot_input_source!r}")
-
-  @property
-  def with_aux(self) -> bool:
-    """Whether the policy has the auxiliary head (either auxiliary target on)."""
-    return self.aux_bev > 0 or self.aux_cues > 0
-
-  def aux_cells(self) -> int:
-    """Outputs of the auxiliary head that are BEV occupancy cells (they come first; 0 without aux_bev)."""
-    return self.aux_bev_frames * self.aux_bev_grid ** 2 if self.aux_bev > 0 else 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,11 +211,9 @@ class SFTConfig:
       raise ValueError(f"SFTConfig.loss: expected aux_bev_grid a divisor of the BEV size ({w.bev_height}, "
                        f"{w.bev_width}) and aux_bev_frames <= {w.k_max + 1} BEV frames of world preset "
                        f"{self.data.world_preset!r}, got {(self.loss.aux_bev_grid, self.loss.aux_bev_frames)}")
-    if (self.k and self.loss.with_aux and self.loss.cot_input_noise > 0
-        and self.loss.cot_input_source == "model"):
-      raise ValueError("SFTConfig.loss: aux_bev / aux_cues > 0 is not supported with cot_input_source='model' "
-                       "(the model-fed pass has no auxiliary head); expected cot_input_source='uniform' or "
-                       "both weights 0")
+    if self.k and self.loss.aux_bev > 0 and self.loss.cot_input_noise > 0 and self.loss.cot_input_source == "model":
+      raise ValueError("SFTConfig.loss: aux_bev > 0 is not supported with cot_input_source='model' (the "
+                       "model-fed pass has no auxiliary head); expected cot_input_source='uniform' or aux_bev=0")
     if self.loss.act_smoothing > 0 and self.fast.bpe and not self.data.fast_dir:
       raise ValueError(f"SFTConfig.loss.act_smoothing={self.loss.act_smoothing}: expected fast.bpe=False "
                        f"(ordinal soft targets need one rounded DCT coefficient per action id), got fast.bpe=True")
@@ -438,7 +418,7 @@ class SFTData:
   dynamics: np.ndarray  # int32 [N, k_max * 8] D_t .. D_{t+k_max-1} (zeros without a tokenizer)
   actions: np.ndarray  # int32 [N, 8 * D] FAST ids, -1 padded
   num_actions: np.ndarray  # int32 [N]
-  aux: np.ndarray | None = None  # uint8 [N, A] the auxiliary targets (BEV cells, then cues; build_aux)
+  aux: np.ndarray | None = None  # uint8 [N, A] the auxiliary BEV occupancy targets (loss.aux_bev > 0)
 
   def __len__(self) -> int:
     return self.images.shape[0]
@@ -494,53 +474,19 @@ def bev_occupancy(bev: np.ndarray, grid: int, frames: int) -> np.ndarray:
   return cells.reshape(n, f * grid * grid).astype(np.uint8)
 
 
-# The visible cues of ``SFTLossConfig.aux_cues``, in the order of the auxiliary head's last outputs.
-CUES: tuple[str, ...] = ("brake_ahead", "signal_left", "signal_right") + tuple(
-    f"light_{s}" for s in schema.LIGHT_STATES)
-CUE_AHEAD_M = (0.0, 60.0)  # ego x range of "ahead" (a brake lamp is read up to 60 m)
-CUE_CORRIDOR_M = 2.5  # |ego y| of the ego corridor (brake_ahead)
-CUE_NEARBY_M = (-5.0, 60.0, 10.0)  # ego x range and |ego y| of "nearby" (signal_left / signal_right)
-
-
-def visible_cues(scene: schema.Scene) -> np.ndarray:
-  """uint8 [N, len(CUES)]: the ``CUES`` at t (scene state 0) of a batch of scenes (ego frame at t)."""
-  box = np.asarray(scene.agent_box)[:, 0]
-  x, y = box[..., 0], np.abs(box[..., 1])
-  valid = np.asarray(scene.agent_valid)[:, 0]
-  signal = np.asarray(scene.agent_signal)[:, 0]
-  vehicle = np.asarray(scene.agent_type) == schema.VEHICLE
-  ahead = valid & vehicle & (x > CUE_AHEAD_M[0]) & (x < CUE_AHEAD_M[1]) & (y < CUE_CORRIDOR_M)
-  near = valid & (x > CUE_NEARBY_M[0]) & (x < CUE_NEARBY_M[1]) & (y < CUE_NEARBY_M[2])
-  light = np.asarray(scene.light)[:, 0]
-  cues = [np.any(ahead & np.asarray(scene.agent_brake)[:, 0], axis=1),
-          np.any(near & (signal == 1), axis=1), np.any(near & (signal == 2), axis=1)]
-  cues += [light == i for i in range(len(schema.LIGHT_STATES))]
-  return np.stack(cues, axis=1).astype(np.uint8)
-
-
 def build_aux(cfg: SFTConfig, split: str, size: int, cache_dir: str, samples: Any = None,
               ds: dataset.DrivingDataset | None = None) -> np.ndarray:
-  """The auxiliary targets of the first ``size`` samples of ``split``: the BEV occupancy cells (with
-  ``loss.aux_bev``), then the visible cues (with ``loss.aux_cues``). Cached on their own (keyed by the
-  data source, split, size and the targets' settings) so that the main SFT cache stays valid."""
+  """The auxiliary BEV occupancy targets of the first ``size`` samples of ``split``, cached on their own
+  (keyed by the data source, split, size, grid and frames) so that the main SFT cache stays valid."""
   ds = ds or world_dataset(cfg)
-  key = {"world": _source(ds), "split": split, "size": size}
-  if cfg.loss.aux_bev > 0:
-    key.update(grid=cfg.loss.aux_bev_grid, frames=cfg.loss.aux_bev_frames)
-  if cfg.loss.aux_cues > 0:
-    key.update(cues=CUES)
-  path = _cache_file(cache_dir, "aux", split, size, key)
+  path = _cache_file(cache_dir, "aux", split, size, {"world": _source(ds), "split": split, "size": size,
+                                                     "grid": cfg.loss.aux_bev_grid, "frames": cfg.loss.aux_bev_frames})
   if os.path.exists(path):
     with np.load(path) as z:
       return z["aux"]
   if samples is None:
     samples = load_samples(ds, split, size)
-  parts = []
-  if cfg.loss.aux_bev > 0:
-    parts.append(bev_occupancy(np.asarray(samples.bev), cfg.loss.aux_bev_grid, cfg.loss.aux_bev_frames))
-  if cfg.loss.aux_cues > 0:
-    parts.append(visible_cues(samples.scene))
-  aux = np.concatenate(parts, axis=1)
+  aux = bev_occupancy(np.asarray(samples.bev), cfg.loss.aux_bev_grid, cfg.loss.aux_bev_frames)
   os.makedirs(cache_dir, exist_ok=True)
   files.atomic_write(path, lambda f: np.savez(f, aux=aux))
   return aux
@@ -583,7 +529,7 @@ def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None,
     # write into one file.
     files.atomic_write(path, lambda f: np.savez(f, **arrays))
   ids, lengths = fast_tok.encode_batch(arrays["trajectory"].astype(np.float64))
-  aux = build_aux(cfg, split, size, cache_dir, samples, ds) if cfg.loss.with_aux else None
+  aux = build_aux(cfg, split, size, cache_dir, samples, ds) if cfg.loss.aux_bev > 0 else None
   return SFTData(**arrays, actions=ids, num_actions=lengths, aux=aux)
 
 
@@ -623,7 +569,7 @@ class SFTBatch:
   ego_state: Any  # float32 [B, 5]
   targets: Any  # int32 [B, L]
   segments: Any  # int8 [B, L] 0 pad, 1 dynamics, 2 actions
-  aux: Any = None  # uint8 [B, A] the auxiliary targets (None without loss.aux_bev / loss.aux_cues)
+  aux: Any = None  # uint8 [B, A] auxiliary BEV occupancy targets (None without loss.aux_bev)
 
 
 def make_batch(data: SFTData, idx: np.ndarray, vocab: vocab_lib.Vocab) -> SFTBatch:
@@ -731,7 +677,7 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
     return module.decode_targets(prefix, corrupt_cot_inputs(batch.targets, batch.segments, *windows,
                                                             noise, rng, first))
 
-  with_aux, cells = cfg.loss.with_aux, cfg.loss.aux_cells()
+  with_aux = cfg.loss.aux_bev > 0
 
   def loss_fn(params, extra, batch: SFTBatch, rng):
     del extra
@@ -747,17 +693,11 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
     m = segment_losses(logits, batch.targets, batch.segments, soft)
     loss = m["loss/dyn"] + cfg.loss.act * m["loss/act"] if cfg.k else cfg.loss.act * m["loss/act"]
     if with_aux:
-      bce = optax.sigmoid_binary_cross_entropy(aux, batch.aux.astype(jnp.float32))
-      if cells:
-        m["loss/aux"] = jnp.mean(bce[:, :cells])
-        loss = loss + cfg.loss.aux_bev * m["loss/aux"]
-      if cfg.loss.aux_cues > 0:
-        m["loss/cues"] = jnp.mean(bce[:, cells:])
-        loss = loss + cfg.loss.aux_cues * m["loss/cues"]
+      m["loss/aux"] = jnp.mean(optax.sigmoid_binary_cross_entropy(aux, batch.aux.astype(jnp.float32)))
+      loss = loss + cfg.loss.aux_bev * m["loss/aux"]
     return loss, {"metrics": m}
 
-  terms = ((("loss/dyn", "loss/act") if cfg.k else ("loss/act",)) + (("loss/aux",) if cells else ())
-           + (("loss/cues",) if cfg.loss.aux_cues > 0 else ()))
+  terms = (("loss/dyn", "loss/act") if cfg.k else ("loss/act",)) + (("loss/aux",) if with_aux else ())
   n = len(data)
   return loop.Task(init=init, init_batch=None if encoder is None else (lambda: encoder), loss=loss_fn,
                    batch=lambda s: make_batch(data, train_indices(n, s, cfg.loop.batch_size, cfg.loop.seed),
@@ -765,7 +705,7 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
                    local_batch=lambda s, rows: make_batch(
                        data, train_indices(n, s, cfg.loop.batch_size, cfg.loop.seed)[rows], vocab),
                    loss_terms=terms, progress_keys=("loss",) + terms + tuple(
-                       f"acc/{t.split('/')[1]}" for t in terms if t not in ("loss/aux", "loss/cues")), assets=assets)
+                       f"acc/{t.split('/')[1]}" for t in terms if t != "loss/aux"), assets=assets)
 
 
 # Loading a trained policy ---------------------------------------------------------------------------
@@ -973,7 +913,7 @@ def prepare(config: SFTConfig, workdir: str, *, with_test: bool = True,
                      test_samples, ds) if with_test else None
   vocab = vocab_lib.Vocab.create(config.cot_layout(tok_ident), fast_tok, len(text.WORDS), config.k)
   model_cfg = dataclasses.replace(model_cfg, vocab_size=vocab.size, max_len=vocab.max_len)
-  if config.loss.with_aux:
+  if config.loss.aux_bev > 0:
     model_cfg = dataclasses.replace(model_cfg, aux_outputs=train.aux.shape[1])
   if model_cfg.symbol_position:
     model_cfg = dataclasses.replace(model_cfg, fast_offset=vocab.action_offset, fast_symbols=vocab.action_symbols,

@@ -3,12 +3,10 @@
 import dataclasses
 import json
 import os
-import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from dynvla_jax.actions import fast
@@ -22,7 +20,6 @@ from dynvla_jax.stages import sft
 from dynvla_jax.stages import tokenizer as tok_stage
 from dynvla_jax.train import loop
 from dynvla_jax.train import metrics
-from dynvla_jax.world import schema
 
 TOK = {"hidden": "32", "mlp_dim": "64", "action_hidden": "16", "data.source": "synthetic", "train_pool": "8",
        "val_size": "2", "eval.batch_size": "8", "figure_examples": "2", "log_every": "1", "ckpt_every": "2",
@@ -294,49 +291,13 @@ def test_bev_occupancy_marks_the_cells_that_hold_an_object():
   assert np.flatnonzero(out[0]).tolist() == [2 * 4 + 1, 16 + 3]
 
 
-def test_visible_cues_read_the_lamps_and_the_light_at_t():
-  n, t, a = 3, 4, 3
-  box = np.zeros((n, t, a, 5), np.float32)
-  box[..., 0] = 200.0  # every slot far away unless set
-  valid = np.ones((n, t, a), bool)
-  brake = np.zeros((n, t, a), bool)
-  signal = np.zeros((n, t, a), np.int32)
-  kind = np.full((n, a), schema.VEHICLE, np.int32)
-  light = np.zeros((n, t), np.int32)
-  box[0, 0, 0, :2] = (20.0, 1.0)  # scene 0: a vehicle 20 m ahead in the corridor, lamps lit
-  brake[0, 0, 0] = True
-  box[0, 0, 1, :2] = (10.0, 6.0)  # ... and one beside it indicating left
-  signal[0, 0, 1] = 1
-  light[0, 0] = 3  # red at t
-  box[1, 0, 0, :2] = (20.0, 4.0)  # scene 1: lamps lit, but outside the corridor
-  brake[1, 0, 0] = True
-  box[1, 0, 1, :2] = (20.0, 0.0)  # lamps lit in the corridor only later (state 1), not at t
-  brake[1, 1, 1] = True
-  box[2, 0, 0, :2] = (20.0, 0.0)  # scene 2: a lit pedestrian is not a brake lamp; an invalid slot is nobody
-  brake[2, 0, 0] = True
-  kind[2, 0] = schema.PEDESTRIAN
-  box[2, 0, 1, :2] = (20.0, 0.0)
-  brake[2, 0, 1] = True
-  valid[2, 0, 1] = False
-  signal[2, 0, 2], box[2, 0, 2, :2] = 2, (30.0, -3.0)  # indicating right, nearby
-  light[2] = (1, 3, 3, 3)  # green at t
-  scene = types.SimpleNamespace(agent_box=box, agent_valid=valid, agent_brake=brake, agent_signal=signal,
-                                agent_type=kind, light=light)
-  cues = sft.visible_cues(scene)
-  assert cues.dtype == np.uint8 and cues.shape == (n, len(sft.CUES))
-  got = [{c for c, on in zip(sft.CUES, row) if on} for row in cues]
-  assert got == [{"brake_ahead", "signal_left", "light_red"}, {"light_none"}, {"signal_right", "light_green"}]
-
-
 def test_aux_bev_head_trains_on_the_frames_and_leaves_the_token_logits_alone(tmp_path, ds):
   wd = str(tmp_path / "aux")
-  cfg = _cfg(2, cot="none", **{"loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2",
-                                "loss.aux_cues": "0.5"})
+  cfg = _cfg(2, cot="none", **{"loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2"})
   ctx = sft.prepare(cfg, wd, with_test=False, ds=ds)
   samples = sft.load_samples(ds, "train", 32)
-  cells = sft.bev_occupancy(np.asarray(samples.bev), 8, 2)  # the BEV cells first, then the cues
-  np.testing.assert_array_equal(ctx["train"].aux, np.concatenate([cells, sft.visible_cues(samples.scene)], 1))
-  assert ctx["model"].aux_outputs == 2 * 64 + len(sft.CUES) and cells.any()
+  np.testing.assert_array_equal(ctx["train"].aux, sft.bev_occupancy(np.asarray(samples.bev), 8, 2))
+  assert ctx["model"].aux_outputs == 2 * 64 and ctx["train"].aux.any()
   task = sft.make_task(cfg, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"])
   params, extra = jax.jit(task.init)(jax.random.key(0))
   batch = task.batch(0)
@@ -344,16 +305,12 @@ def test_aux_bev_head_trains_on_the_frames_and_leaves_the_token_logits_alone(tmp
   args = (batch.images, batch.text, batch.ego_state, batch.targets)
   logits, aux_logits = jax.jit(lambda p: model.apply({"params": p}, *args, with_aux=True))(params)
   np.testing.assert_array_equal(logits, jax.jit(lambda p: model.apply({"params": p}, *args))(params))
-  assert aux_logits.shape == (8, 2 * 64 + len(sft.CUES))
+  assert aux_logits.shape == (8, 2 * 64)
   # The weighted sigmoid cross-entropy is part of the loss, and its gradient reaches the patch embedding.
   metrics_of = jax.jit(lambda p: task.loss(p, extra, batch, jax.random.key(1)))
   loss, out = metrics_of(params)
   m = out["metrics"]
-  np.testing.assert_allclose(loss, m["loss/act"] + 2.0 * m["loss/aux"] + 0.5 * m["loss/cues"], rtol=1e-6)
-  bce = optax.sigmoid_binary_cross_entropy(
-      jax.jit(lambda p: model.apply({"params": p}, *args, with_aux=True)[1])(params), batch.aux.astype(np.float32))
-  np.testing.assert_allclose([m["loss/aux"], m["loss/cues"]], [bce[:, :128].mean(), bce[:, 128:].mean()],
-                             rtol=1e-5)
+  np.testing.assert_allclose(loss, m["loss/act"] + 2.0 * m["loss/aux"], rtol=1e-6)
   g = jax.jit(jax.grad(lambda p: task.loss(p, extra, batch, jax.random.key(1))[1]["metrics"]["loss/aux"]))(params)
   assert float(jnp.abs(g["patch_embed"]["kernel"]).max()) > 0 and float(jnp.abs(g["head"]["kernel"]).max()) == 0
 
@@ -365,11 +322,8 @@ def test_aux_bev_config_errors():
     _cfg(2, **{"loss.aux_bev": "1", "loss.aux_bev_grid": "5"})
   with pytest.raises(ValueError, match=r"aux_bev_frames <= 5 BEV frames"):
     _cfg(2, **{"loss.aux_bev": "1", "loss.aux_bev_frames": "6"})
-  with pytest.raises(ValueError, match="aux_cues: expected a weight >= 0"):
-    _cfg(2, **{"loss.aux_cues": "-0.5"})
-  for weight in ("loss.aux_bev", "loss.aux_cues"):
-    with pytest.raises(ValueError, match="aux_bev / aux_cues > 0 is not supported with cot_input_source='model'"):
-      _cfg(2, cot="dynamics", horizon="1", **NOISE, **{weight: "1"})
+  with pytest.raises(ValueError, match="aux_bev > 0 is not supported with cot_input_source='model'"):
+    _cfg(2, cot="dynamics", horizon="1", **NOISE, **{"loss.aux_bev": "1"})
   _cfg(2, cot="none", **NOISE, **{"loss.aux_bev": "1"})  # without a CoT the noise (and its source) is inert
   with pytest.raises(ValueError, match="with_aux=True needs a policy with aux_outputs"):
     cfg = policy_lib.PolicyConfig(image_size=(32, 64), patch_size=8, hidden=32, depth=1, num_heads=2,
