@@ -263,7 +263,7 @@ def load_data(cfg: EgoMLPConfig, split: str, cache_dir: str,
   with_scene = split == "test"
   if dataset is not None:
     return read_split(dataset, split, size, with_scene=with_scene)
-  key = json.dumps({"world": w.to_dict(), "split": split, "size": size, "scene": with_scene},
+  key = json.dumps({"world": dataset_lib.world_identity(w), "split": split, "size": size, "scene": with_scene},
                    sort_keys=True, default=str)
   path = os.path.join(cache_dir, f"ego_{split}_{size}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz")
   treedef = jax.tree_util.tree_structure(_template(with_scene))

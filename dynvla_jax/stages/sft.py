@@ -454,7 +454,7 @@ def _cot_tokens(cfg: SFTConfig, samples: Any, tok: dt.Tokenizer | None, tok_para
 
 def _source(ds: dataset.DrivingDataset) -> dict[str, Any]:
   """What identifies a data source in a cache key: the world config, or the dataset's type and root."""
-  return ds.cfg.to_dict() if hasattr(ds, "cfg") else {"dataset": type(ds).__name__,
+  return dataset.world_identity(ds.cfg) if hasattr(ds, "cfg") else {"dataset": type(ds).__name__,
                                                          "root": getattr(ds, "root", None)}
 
 

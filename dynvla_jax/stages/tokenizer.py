@@ -50,6 +50,7 @@ from dynvla_jax.train import config as config_lib
 from dynvla_jax.train import loop
 from dynvla_jax.train import metrics as metrics_lib
 from dynvla_jax.world import config as wconfig
+from dynvla_jax.world import dataset as dataset_lib
 from dynvla_jax.world import schema
 
 
@@ -429,7 +430,7 @@ def _world_clips(w: wconfig.WorldConfig, split: str, size: int, world_cache_dir:
 def load_clips(cfg: TokenizerStageConfig, split: str, size: int, cache_dir: str) -> Clips:
   """Generate (or read from the cache) the first ``size`` clips of ``split``."""
   w = cfg.world_config()
-  key = json.dumps({"world": w.to_dict(), "split": split, "size": size, "source": cfg.data.source},
+  key = json.dumps({"world": dataset_lib.world_identity(w), "split": split, "size": size, "source": cfg.data.source},
                    sort_keys=True, default=str)
   name = f"{cfg.data.source}_{split}_{size}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz"
   path = os.path.join(cache_dir, name)

@@ -258,12 +258,23 @@ def _shard_rows(path: str) -> int:
     raise ValueError(f"shard {path} is corrupt or incomplete ({type(e).__name__}: {e})") from e
 
 
+# What the generator and the renderer make of a config. Bump it with any change to either that alters
+# the samples, so caches written by an earlier version are never read as the current world's.
+# 2: larger tail-lamp clusters (brake lamps readable at `small`, 2026-12-23).
+WORLD_VERSION = 2
+
+
 def _jsonable(d):
   return json.loads(json.dumps(d, default=list))
 
 
+def world_identity(cfg: wconfig.WorldConfig) -> dict:
+  """What a cache of the world's samples is keyed on: the config and WORLD_VERSION."""
+  return dict(cfg.to_dict(), world_version=WORLD_VERSION)
+
+
 def config_hash(cfg: wconfig.WorldConfig) -> str:
-  """Short hash of the world config (any field change gives a new cache directory)."""
-  d = cfg.to_dict()
+  """Short hash of world_identity(cfg) (any change gives a new cache directory)."""
+  d = world_identity(cfg)
   blob = json.dumps(_jsonable(d), sort_keys=True).encode()
   return hashlib.sha256(blob).hexdigest()[:12]

@@ -202,10 +202,10 @@ def _object_colour(kind, color, brake, signal, light_state, axis, sign, local, s
   shade = jnp.where(axis == 2, 1.0, jnp.where(axis == 0, 0.82, 0.66))
   end_face = axis == 0
   rear = end_face & (sign < 0)
-  lamp_band = end_face & (zf > 0.42) & (zf < 0.58)
+  lamp_band = end_face & (zf > 0.25) & (zf < 0.60)
   yf = ly / jnp.maximum(0.5 * wd, 1e-3)  # -1 right edge .. +1 left edge (box frame, both end faces)
   outer = jnp.abs(yf) > 0.72
-  inner = (jnp.abs(yf) > 0.38) & ~outer
+  inner = (jnp.abs(yf) > 0.12) & ~outer
   ind_on = jnp.where(yf > 0, (signal == 1) | (signal == 3), (signal == 2) | (signal == 3))
   vehicle = jnp.where((zf > 0.62) & (zf < 0.93) & (axis != 2), O_GLASS, color % 8)
   vehicle = jnp.where(lamp_band & inner, jnp.where(rear, jnp.where(brake, O_BRAKE_ON, O_BRAKE_OFF), O_HEADLAMP),
