@@ -127,8 +127,10 @@ def _finished(workdir: str, config: Any) -> dict[str, Any] | None:
 
 
 def _ensure_shared(ctx: pipeline.Context, log: Callable[[str], None]) -> None:
-  """The pipeline's world cache and FAST tokenizer (cheap); the tokenizer is trained on demand."""
+  """The pipeline's world cache and FAST tokenizer (cheap); the tokenizer is trained on demand. A workdir
+  of another world version is refused (``pipeline.check_world_version``)."""
   from dynvla_jax.actions import fast
+  pipeline.check_world_version(ctx.workdir)
   if not os.path.exists(os.path.join(ctx.path("fast"), fast.META_FILE)):
     log("ablate: fitting the shared FAST tokenizer")
     pipeline.fit_fast(ctx)

@@ -51,6 +51,7 @@ from dynvla_jax import files
 from dynvla_jax.actions import fast
 from dynvla_jax.train import config as config_lib
 from dynvla_jax.world import config as wconfig
+from dynvla_jax.world import dataset
 
 PRESETS: tuple[str, ...] = ("tiny", "small", "base", "paper")
 STATE_FILE = "pipeline.json"
@@ -373,6 +374,18 @@ def read_state(workdir: str) -> dict[str, Any]:
                        "resume from their own checkpoints)") from e
 
 
+def check_world_version(workdir: str, state: Mapping[str, Any] | None = None) -> None:
+  """Refuse a workdir whose stages ran on another version of the world (``dataset.WORLD_VERSION``): its
+  runs, tables and caches describe scenes the code no longer makes. Before the version was recorded
+  (6f0e7f1) the world was version 1."""
+  state = read_state(workdir) if state is None else state
+  made = state.get("world_version", 1)
+  if state.get("stages") and made != dataset.WORLD_VERSION:
+    raise ValueError(f"{workdir}: its stages ran on world version {made}, this code's world is version "
+                     f"{dataset.WORLD_VERSION} (see WORLD_VERSION in dynvla_jax/world/dataset.py); move the "
+                     "workdir aside or use another --workdir to run the pipeline afresh")
+
+
 def _write_state(workdir: str, state: Mapping[str, Any]) -> None:
   # Atomic: an interrupted write never leaves a broken state file.
   files.atomic_write_text(os.path.join(workdir, STATE_FILE), json.dumps(state, indent=2))
@@ -646,7 +659,8 @@ def run(preset: str, workdir: str, *, overrides: Sequence[str] = (), stages: Seq
   if state.get("preset", preset) != preset:
     raise ValueError(f"{workdir}: a pipeline of preset {state['preset']!r} lives here, expected {preset!r}; "
                      "use another --workdir")
-  state.update(preset=preset, commit=git_commit(), overrides=list(overrides))
+  check_world_version(workdir, state)
+  state.update(preset=preset, world_version=dataset.WORLD_VERSION, commit=git_commit(), overrides=list(overrides))
   state.setdefault("stages", {})
   selected = [s for s in STAGES if stages is None or s.name in stages]
   use_compilation_cache(workdir)

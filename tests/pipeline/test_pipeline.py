@@ -7,8 +7,9 @@ import os
 
 import pytest
 
-from dynvla_jax.stages import evaluate, pipeline, report
+from dynvla_jax.stages import ablate, evaluate, pipeline, report
 from dynvla_jax.train import config as config_lib
+from dynvla_jax.world import dataset
 
 
 def _fake_stages(calls, fail=(), knob=None):
@@ -83,6 +84,23 @@ def test_runner_refuses_another_preset_and_bad_names(tmp_path, monkeypatch):
     pipeline.run("huge", wd, log=lambda _: None)
   with pytest.raises(ValueError, match="unknown"):
     pipeline.run("tiny", wd, stages=["nope"], log=lambda _: None)
+
+
+def test_a_workdir_of_another_world_version_is_refused(tmp_path, monkeypatch):
+  calls = []
+  monkeypatch.setattr(pipeline, "STAGES", _fake_stages(calls))
+  wd = str(tmp_path / "run")
+  pipeline.run("tiny", wd, log=lambda _: None)
+  assert pipeline.read_state(wd)["world_version"] == dataset.WORLD_VERSION
+  pipeline.run("tiny", wd, log=lambda _: None)  # the same world: a rerun
+  monkeypatch.setattr(dataset, "WORLD_VERSION", dataset.WORLD_VERSION + 1)
+  ran = len(calls)
+  with pytest.raises(ValueError, match=f"world version {dataset.WORLD_VERSION - 1}, this code's world is version"):
+    pipeline.run("tiny", wd, log=lambda _: None)
+  with pytest.raises(ValueError, match="move the workdir aside"):
+    ablate.run("horizon", "tiny", wd, log=lambda _: None)
+  assert len(calls) == ran  # refused before any stage ran
+  pipeline.run("tiny", str(tmp_path / "fresh"), log=lambda _: None)  # a new workdir is fine
 
 
 def test_a_corrupt_state_file_is_a_clear_error(tmp_path):
@@ -228,7 +246,6 @@ def test_policy_and_baseline_inputs_are_checked(tmp_path):
 
 
 def test_ablation_studies_rows_and_tables(tmp_path):
-  from dynvla_jax.stages import ablate
   assert [r.label["K"] for r in ablate.runs("horizon")] == [0, 1, 2, 3, 4]
   assert [(r.label["N_ego"], r.label["N_env"]) for r in ablate.runs("tokens")] == [
       (4, 4), (2, 6), (6, 2), (2, 2), (8, 8)]
@@ -263,7 +280,6 @@ def test_study_finding_says_whether_the_default_tops_the_study():
 
 
 def test_seeds_study_places_runs_and_summarises_the_orderings_over_seeds(tmp_path):
-  from dynvla_jax.stages import ablate
   ctx = pipeline.Context("tiny", str(tmp_path), {})
   zero, one = ablate.seed_runs(ctx, 0), ablate.seed_runs(ctx, 1)
   assert list(zero) == list(ablate.SEED_METHODS)
