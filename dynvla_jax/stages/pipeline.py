@@ -376,8 +376,8 @@ def read_state(workdir: str) -> dict[str, Any]:
 
 def check_world_version(workdir: str, state: Mapping[str, Any] | None = None) -> None:
   """Refuse a workdir whose stages ran on another version of the world (``dataset.WORLD_VERSION``): its
-  runs, tables and caches describe scenes the code no longer makes. Before the version was recorded
-  (6f0e7f1) the world was version 1."""
+  runs, tables and caches describe scenes the code no longer makes. A state without a version predates
+  its recording (c312141; the world became version 2 at 6f0e7f1, the commit before): version 1."""
   state = read_state(workdir) if state is None else state
   made = state.get("world_version", 1)
   if state.get("stages") and made != dataset.WORLD_VERSION:

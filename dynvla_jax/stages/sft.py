@@ -454,8 +454,9 @@ def _cot_tokens(cfg: SFTConfig, samples: Any, tok: dt.Tokenizer | None, tok_para
 
 def _source(ds: dataset.DrivingDataset) -> dict[str, Any]:
   """What identifies a data source in a cache key: the world config, or the dataset's type and root."""
-  return dataset.world_identity(ds.cfg) if hasattr(ds, "cfg") else {"dataset": type(ds).__name__,
-                                                         "root": getattr(ds, "root", None)}
+  if hasattr(ds, "cfg"):
+    return dataset.world_identity(ds.cfg)
+  return {"dataset": type(ds).__name__, "root": getattr(ds, "root", None)}
 
 
 def _cache_file(cache_dir: str, prefix: str, split: str, size: int, key: dict[str, Any]) -> str:

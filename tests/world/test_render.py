@@ -34,8 +34,8 @@ def small_camera():
 
 
 def _changed(a, b):
-  """Pixels whose colour differs clearly between two renders (sum of |dRGB| > 30 of 765)."""
-  return int((np.abs(np.asarray(a, np.int32) - np.asarray(b, np.int32)).sum(-1) > 30).sum())
+  """[H, W] mask of the pixels whose colour differs clearly between two renders (sum of |dRGB| > 30 of 765)."""
+  return np.abs(np.asarray(a, np.int32) - np.asarray(b, np.int32)).sum(-1) > 30
 
 
 @pytest.mark.parametrize("distance,at_least", [(15.0, 12), (30.0, 4), (40.0, 1)])
@@ -43,9 +43,9 @@ def test_brake_lamps_are_readable_at_small(small_camera, distance, at_least):
   # The lamp cluster covers 35% of the rear face's height: at 64 x 128 pixels a braking leader changes
   # 18 / 8 / 2 pixels at 15 / 30 / 40 m (with the earlier 16% band: 4 / 2 / 0, too few to learn from).
   lit, dark = small_camera(distance, True, 0), small_camera(distance, False, 0)
-  assert _changed(lit, dark) >= at_least
+  diff = _changed(lit, dark)
+  assert diff.sum() >= at_least
   red = np.asarray(lit, np.int32)
-  diff = np.abs(red - np.asarray(dark, np.int32)).sum(-1) > 30
   assert (red[diff, 0] > red[diff, 1] + 60).all()  # what changed turned red
 
 
@@ -54,7 +54,7 @@ def test_indicators_show_the_side(small_camera):
   off = small_camera(15.0, False, 0)
   for signal, side in ((1, "left"), (2, "right")):
     on = small_camera(15.0, False, signal)
-    cols = np.nonzero((np.abs(np.asarray(on, np.int32) - np.asarray(off, np.int32)).sum(-1) > 30).any(0))[0]
+    cols = np.nonzero(_changed(on, off).any(0))[0]
     assert cols.size > 0, side
     centre = off.shape[1] / 2
     assert (cols < centre).all() if side == "left" else (cols >= centre).all(), (side, cols)
