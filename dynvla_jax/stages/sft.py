@@ -16,7 +16,8 @@ FAST is fitted on the train trajectories (``fast`` config) and saved in ``WORKDI
 from a finished FAST directory (``data.fast_dir``).
 
 Loss: L_SFT = L_dyn + lambda_act L_act, each the mean token NLL over its segment (BOD .. EOD and
-BOA .. EOA), with per-segment token accuracy logged beside them.
+BOA .. EOA), with per-segment token accuracy logged beside them. Without a CoT (K = 0) there is no
+L_dyn for lambda_act to weigh the actions against: the loss is L_act, and ``loss.act`` is inert.
 
 Public API for later stages: ``load(workdir) -> (Planner, SFTConfig)`` restores a trained policy.
 """
@@ -89,7 +90,9 @@ COT_INPUT_SOURCES = ("uniform", "model")
 
 @dataclasses.dataclass(frozen=True)
 class SFTLossConfig:
-  act: float = 1.0  # lambda_act: weight of the action segment's NLL (paper: 1.0)
+  # lambda_act: weight of the action segment's NLL against the CoT segment's (paper: 1.0). Inert
+  # without a CoT (K = 0), whose loss is the action NLL alone (plus the auxiliary term, if any).
+  act: float = 1.0
   # Ordinal soft targets for the action ids (not in the paper, which uses one-hot targets): the target of
   # an action position becomes a Gaussian of this width (in FAST integer steps) over the neighbouring
   # action ids, so a plan one rounding step away is penalised less than one ten steps away. 0 = one-hot.
@@ -282,9 +285,14 @@ def _small() -> SFTConfig:
   # Measured (2026-12-22, Dynamics CoT, seeds 0 / 1 / 2): PDMS 77.7 / 76.7 / 77.8 against 76.3 / 76.3 /
   # 77.5 without it (`emergency_brake` 33.1 / 26.1 / 36.8 against 25.8 / 23.7 / 33.4); weight 10: 76.7
   # (seed 0). No CoT, seed 0: 77.3 against 78.2. RFT on the seed-0 Dynamics-CoT run: 80.5 against 80.0.
+  # lambda_act 3 (the paper: 1): the 16 dynamics tokens are the harder segment (NLL 1.20 per token
+  # against the actions' 0.26 at lambda_act 1) and outweighed the actions. Measured (world version 2,
+  # Dynamics CoT, seeds 0 / 1 / 2): PDMS 78.4 / 76.9 / 77.9 against 76.9 / 75.8 / 74.6 at lambda_act 1,
+  # and after RFT (DynVLA) 81.5 / 81.9 / 80.0 against 78.3 / 78.3 / 75.0. Inert without a CoT.
   return SFTConfig(model=_model("small", "S", ego_scale=SMALL_EGO_SCALE),
                    fast=fast.get_config("small", scale=5.0, bpe=False),
-                   data=SFTDataConfig(world_preset="small"), loss=SFTLossConfig(cot_input_noise=0.5, aux_bev=3.0),
+                   data=SFTDataConfig(world_preset="small"),
+                   loss=SFTLossConfig(act=3.0, cot_input_noise=0.5, aux_bev=3.0),
                    optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
                    loop=config_lib.LoopConfig(steps=1500, batch_size=16, log_every=50, ckpt_every=500))
 
@@ -692,7 +700,7 @@ def make_task(cfg: SFTConfig, data: SFTData, vocab: vocab_lib.Vocab, model_cfg: 
     if with_aux:
       logits, aux = logits
     m = segment_losses(logits, batch.targets, batch.segments, soft)
-    loss = m["loss/dyn"] + cfg.loss.act * m["loss/act"] if cfg.k else cfg.loss.act * m["loss/act"]
+    loss = m["loss/dyn"] + cfg.loss.act * m["loss/act"] if cfg.k else m["loss/act"]
     if with_aux:
       m["loss/aux"] = jnp.mean(optax.sigmoid_binary_cross_entropy(aux, batch.aux.astype(jnp.float32)))
       loss = loss + cfg.loss.aux_bev * m["loss/aux"]
@@ -874,10 +882,10 @@ def eval_keys(config: Any) -> tuple[str, ...]:
 
 
 def inert_keys(config: SFTConfig) -> tuple[str, ...]:
-  """Fields that cannot change this config's training: the CoT input noise (and its source) of a run
-  without a CoT, the auxiliary BEV target's grid and frames without its loss (so a finished run is
-  reused when only those change)."""
-  noise = ("loss.cot_input_noise", "loss.cot_input_source") if config.k == 0 else ()
+  """Fields that cannot change this config's training: lambda_act and the CoT input noise (and its
+  source) of a run without a CoT, the auxiliary BEV target's grid and frames without its loss (so a
+  finished run is reused when only those change)."""
+  noise = ("loss.act", "loss.cot_input_noise", "loss.cot_input_source") if config.k == 0 else ()
   return noise + (("loss.aux_bev_grid", "loss.aux_bev_frames") if config.loss.aux_bev == 0 else ())
 
 

@@ -123,8 +123,8 @@ def test_without_cot_needs_no_tokenizer(tmp_path, ds):
   # The auxiliary BEV term is logged, and the saved policy keeps its head (never decoded).
   assert all(np.isfinite(r["loss/aux"]) for r in rows)
   assert c.aux_outputs == 2 * 64 and "aux_head" in planner.params
-  # Without a CoT the CoT input noise changes nothing, so the finished run is reused, not refused.
-  again = sft.main(_cfg(2, cot="none", **opts, **{"loss.cot_input_noise": "0.5"}), wd, ds=ds)
+  # Without a CoT the CoT input noise and lambda_act change nothing, so the finished run is reused.
+  again = sft.main(_cfg(2, cot="none", **opts, **{"loss.cot_input_noise": "0.5", "loss.act": "3.0"}), wd, ds=ds)
   assert again["training"]["resumed_from"] == 2 and again["overall"] == s["overall"]
 
 
@@ -203,6 +203,27 @@ def test_cot_input_source_is_checked_and_inert_without_a_cot():
   # The auxiliary BEV target's grid and frames are inert without its loss, and only then.
   assert "loss.aux_bev_grid" in sft.inert_keys(_cfg(2, cot="dynamics", horizon="2"))
   assert not sft.inert_keys(_cfg(2, cot="dynamics", horizon="2", **{"loss.aux_bev": "1.0"}))
+
+
+def test_lambda_act_weighs_the_actions_against_the_cot_and_is_inert_without_one(tmp_path, tok_dir, ds):
+  """L_SFT = L_dyn + lambda_act L_act with a CoT; without one the loss is L_act whatever lambda_act."""
+  for cot, extra in (("dynamics", {"tokenizer_dir": tok_dir, "horizon": "1"}), ("none", {})):
+    losses = {}
+    for act in (1.0, 3.0):
+      cfg = _cfg(2, cot=cot, **extra, **{"loss.act": str(act)})
+      ctx = sft.prepare(cfg, str(tmp_path / f"{cot}_{act}"), with_test=False, ds=ds)
+      task = sft.make_task(cfg, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"])
+      params, state = jax.jit(task.init)(jax.random.key(0))
+      loss, out = jax.jit(lambda p, b: task.loss(p, state, b, jax.random.key(1)))(params, task.batch(0))
+      losses[act] = (float(loss), {k: float(v) for k, v in out["metrics"].items()})
+    for act, (loss, m) in losses.items():
+      want = m["loss/dyn"] + act * m["loss/act"] if cot == "dynamics" else m["loss/act"]
+      assert m["loss/act"] > 0 and loss == pytest.approx(want, rel=1e-6), (cot, act)
+    assert (losses[3.0][0] > losses[1.0][0] + 1e-3) == (cot == "dynamics")
+  assert "loss.act" in sft.inert_keys(_cfg(2, cot="none"))
+  assert "loss.act" not in sft.inert_keys(_cfg(2, cot="dynamics", horizon="2"))
+  # The small preset weighs the actions 3 to 1 (measured; README), the paper's presets keep 1.
+  assert sft.get_config("small").loss.act == 3.0 and sft.get_config("paper").loss.act == 1.0
 
 
 def test_act_smoothing_config_errors():
