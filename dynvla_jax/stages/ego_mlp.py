@@ -39,7 +39,6 @@ the PDM Score next to constant velocity and writes ``WORKDIR/summary.json``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -263,9 +262,8 @@ def load_data(cfg: EgoMLPConfig, split: str, cache_dir: str,
   with_scene = split == "test"
   if dataset is not None:
     return read_split(dataset, split, size, with_scene=with_scene)
-  key = json.dumps({"world": dataset_lib.world_identity(w), "split": split, "size": size, "scene": with_scene},
-                   sort_keys=True, default=str)
-  path = os.path.join(cache_dir, f"ego_{split}_{size}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz")
+  path = dataset_lib.cache_file(cache_dir, "ego", split, size, {"world": dataset_lib.world_identity(w),
+                                                                "split": split, "size": size, "scene": with_scene})
   treedef = jax.tree_util.tree_structure(_template(with_scene))
   if os.path.exists(path):
     with np.load(path) as z:

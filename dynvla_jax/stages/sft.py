@@ -25,7 +25,6 @@ Public API for later stages: ``load(workdir) -> (Planner, SFTConfig)`` restores 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -467,12 +466,6 @@ def _source(ds: dataset.DrivingDataset) -> dict[str, Any]:
   return {"dataset": type(ds).__name__, "root": getattr(ds, "root", None)}
 
 
-def _cache_file(cache_dir: str, prefix: str, split: str, size: int, key: dict[str, Any]) -> str:
-  """CACHE_DIR/PREFIX_SPLIT_SIZE_HASH.npz, HASH the first 16 hex digits of the key's sorted JSON."""
-  digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-  return os.path.join(cache_dir, f"{prefix}_{split}_{size}_{digest}.npz")
-
-
 def bev_occupancy(bev: np.ndarray, grid: int, frames: int) -> np.ndarray:
   """uint8 [N, frames * grid * grid]: whether each cell of BEV_t .. BEV_{t+frames-1} ([N, G, Hb, Wb]
   class maps) holds an object pixel (``cot.OBJECT_CLASSES``); frames major, then row-major cells."""
@@ -488,8 +481,9 @@ def build_aux(cfg: SFTConfig, split: str, size: int, cache_dir: str, samples: An
   """The auxiliary BEV occupancy targets of the first ``size`` samples of ``split``, cached on their own
   (keyed by the data source, split, size, grid and frames) so that the main SFT cache stays valid."""
   ds = ds or world_dataset(cfg)
-  path = _cache_file(cache_dir, "aux", split, size, {"world": _source(ds), "split": split, "size": size,
-                                                     "grid": cfg.loss.aux_bev_grid, "frames": cfg.loss.aux_bev_frames})
+  path = dataset.cache_file(cache_dir, "aux", split, size, {"world": _source(ds), "split": split, "size": size,
+                                                            "grid": cfg.loss.aux_bev_grid,
+                                                            "frames": cfg.loss.aux_bev_frames})
   if os.path.exists(path):
     with np.load(path) as z:
       return z["aux"]
@@ -515,7 +509,7 @@ def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None,
          "tokenizer_step": tok_ident.get("step")}
   if cfg.cot in ("meta", "bev"):  # their CoT tokens replace the dynamics tokens in the cached arrays
     key["cot"] = cfg.cot if cfg.cot == "meta" else f"bev{cfg.bev_grid}"
-  path = _cache_file(cache_dir, "sft", split, size, key)
+  path = dataset.cache_file(cache_dir, "sft", split, size, key)
   cached = [f for f in SFTData.FIELDS if f not in ("actions", "num_actions")]
   if os.path.exists(path):
     try:

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import os
 import sys
@@ -430,10 +429,9 @@ def _world_clips(w: wconfig.WorldConfig, split: str, size: int, world_cache_dir:
 def load_clips(cfg: TokenizerStageConfig, split: str, size: int, cache_dir: str) -> Clips:
   """Generate (or read from the cache) the first ``size`` clips of ``split``."""
   w = cfg.world_config()
-  key = json.dumps({"world": dataset_lib.world_identity(w), "split": split, "size": size, "source": cfg.data.source},
-                   sort_keys=True, default=str)
-  name = f"{cfg.data.source}_{split}_{size}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz"
-  path = os.path.join(cache_dir, name)
+  path = dataset_lib.cache_file(cache_dir, cfg.data.source, split, size,
+                                {"world": dataset_lib.world_identity(w), "split": split, "size": size,
+                                 "source": cfg.data.source})
   if os.path.exists(path):
     with np.load(path) as z:
       return Clips(images=z["images"], bev=z["bev"], ego_motion=z["ego_motion"])

@@ -23,7 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from typing import Iterator, Protocol
+from typing import Any, Iterator, Mapping, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -271,6 +271,14 @@ def _jsonable(d):
 def world_identity(cfg: wconfig.WorldConfig) -> dict:
   """What a cache of the world's samples is keyed on: the config and WORLD_VERSION."""
   return dict(cfg.to_dict(), world_version=WORLD_VERSION)
+
+
+def cache_file(cache_dir: str, prefix: str, split: str, size: int, key: Mapping[str, Any]) -> str:
+  """CACHE_DIR/PREFIX_SPLIT_SIZE_HASH.npz for a cache of a split's first ``size`` samples, HASH the
+  first 16 hex digits of the sha256 of ``key``'s sorted JSON (``key`` holds ``world_identity`` or
+  whatever else identifies the source, plus what the cached arrays depend on)."""
+  digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+  return os.path.join(cache_dir, f"{prefix}_{split}_{size}_{digest}.npz")
 
 
 def config_hash(cfg: wconfig.WorldConfig) -> str:
