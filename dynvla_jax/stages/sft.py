@@ -287,7 +287,8 @@ def _small() -> SFTConfig:
   # lambda_act 3 (the paper: 1): the 16 dynamics tokens are the harder segment (NLL 1.20 per token
   # against the actions' 0.26 at lambda_act 1) and outweighed the actions. Measured (world version 2,
   # Dynamics CoT, seeds 0 / 1 / 2): PDMS 78.4 / 76.9 / 77.9 against 76.9 / 75.8 / 74.6 at lambda_act 1,
-  # and after RFT (DynVLA) 81.5 / 81.9 / 80.0 against 78.3 / 78.3 / 75.0. Inert without a CoT.
+  # and after RFT (DynVLA) 81.5 / 81.9 / 80.0 against 78.3 / 78.3 / 75.0. Inert without a CoT. It costs
+  # closed loop: DynVLA's Driving Score 43.8 / 41.8 / 50.3 against 53.5 / 52.1 / 55.0 (README).
   return SFTConfig(model=_model("small", "S", ego_scale=SMALL_EGO_SCALE),
                    fast=fast.get_config("small", scale=5.0, bpe=False),
                    data=SFTDataConfig(world_preset="small"),
