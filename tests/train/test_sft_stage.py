@@ -208,10 +208,10 @@ def test_cot_input_source_is_checked_and_inert_without_a_cot():
 def test_lambda_act_weighs_the_actions_against_the_cot_and_is_inert_without_one(tmp_path, tok_dir, ds):
   """L_SFT = L_dyn + lambda_act L_act with a CoT; without one the loss is L_act whatever lambda_act."""
   for cot, extra in (("dynamics", {"tokenizer_dir": tok_dir, "horizon": "1"}), ("none", {})):
-    losses = {}
+    losses, base = {}, _cfg(2, cot=cot, **extra)
+    ctx = sft.prepare(base, str(tmp_path / cot), with_test=False, ds=ds)  # lambda_act does not touch the data
     for act in (1.0, 3.0):
-      cfg = _cfg(2, cot=cot, **extra, **{"loss.act": str(act)})
-      ctx = sft.prepare(cfg, str(tmp_path / f"{cot}_{act}"), with_test=False, ds=ds)
+      cfg = dataclasses.replace(base, loss=dataclasses.replace(base.loss, act=act))
       task = sft.make_task(cfg, ctx["train"], ctx["vocab"], ctx["model"], ctx["assets"])
       params, state = jax.jit(task.init)(jax.random.key(0))
       loss, out = jax.jit(lambda p, b: task.loss(p, state, b, jax.random.key(1)))(params, task.batch(0))
