@@ -262,8 +262,8 @@ def load_data(cfg: EgoMLPConfig, split: str, cache_dir: str,
   with_scene = split == "test"
   if dataset is not None:
     return read_split(dataset, split, size, with_scene=with_scene)
-  path = dataset_lib.cache_file(cache_dir, "ego", split, size, {"world": dataset_lib.world_identity(w),
-                                                                "split": split, "size": size, "scene": with_scene})
+  path = dataset_lib.cache_file(cache_dir, "ego", split, size,
+                                {"world": dataset_lib.world_identity(w), "scene": with_scene})
   treedef = jax.tree_util.tree_structure(_template(with_scene))
   if os.path.exists(path):
     with np.load(path) as z:

@@ -482,8 +482,7 @@ def build_aux(cfg: SFTConfig, split: str, size: int, cache_dir: str, samples: An
   """The auxiliary BEV occupancy targets of the first ``size`` samples of ``split``, cached on their own
   (keyed by the data source, split, size, grid and frames) so that the main SFT cache stays valid."""
   ds = ds or world_dataset(cfg)
-  path = dataset.cache_file(cache_dir, "aux", split, size, {"world": _source(ds), "split": split, "size": size,
-                                                            "grid": cfg.loss.aux_bev_grid,
+  path = dataset.cache_file(cache_dir, "aux", split, size, {"world": _source(ds), "grid": cfg.loss.aux_bev_grid,
                                                             "frames": cfg.loss.aux_bev_frames})
   if os.path.exists(path):
     with np.load(path) as z:
@@ -506,8 +505,7 @@ def build_split(cfg: SFTConfig, split: str, size: int, tok: dt.Tokenizer | None,
   fraction of a second), so runs with other FAST settings share the cache.
   """
   ds = ds or world_dataset(cfg)
-  key = {"world": _source(ds), "split": split, "size": size, "tokenizer": tok_ident.get("tokenizer"),
-         "tokenizer_step": tok_ident.get("step")}
+  key = {"world": _source(ds), "tokenizer": tok_ident.get("tokenizer"), "tokenizer_step": tok_ident.get("step")}
   if cfg.cot in ("meta", "bev"):  # their CoT tokens replace the dynamics tokens in the cached arrays
     key["cot"] = cfg.cot if cfg.cot == "meta" else f"bev{cfg.bev_grid}"
   path = dataset.cache_file(cache_dir, "sft", split, size, key)

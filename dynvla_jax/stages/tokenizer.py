@@ -430,8 +430,7 @@ def load_clips(cfg: TokenizerStageConfig, split: str, size: int, cache_dir: str)
   """Generate (or read from the cache) the first ``size`` clips of ``split``."""
   w = cfg.world_config()
   path = dataset_lib.cache_file(cache_dir, cfg.data.source, split, size,
-                                {"world": dataset_lib.world_identity(w), "split": split, "size": size,
-                                 "source": cfg.data.source})
+                                {"world": dataset_lib.world_identity(w), "source": cfg.data.source})
   if os.path.exists(path):
     with np.load(path) as z:
       return Clips(images=z["images"], bev=z["bev"], ego_motion=z["ego_motion"])

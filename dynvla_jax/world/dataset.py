@@ -275,9 +275,11 @@ def world_identity(cfg: wconfig.WorldConfig) -> dict:
 
 def cache_file(cache_dir: str, prefix: str, split: str, size: int, key: Mapping[str, Any]) -> str:
   """CACHE_DIR/PREFIX_SPLIT_SIZE_HASH.npz for a cache of a split's first ``size`` samples, HASH the
-  first 16 hex digits of the sha256 of ``key``'s sorted JSON (``key`` holds ``world_identity`` or
-  whatever else identifies the source, plus what the cached arrays depend on)."""
-  digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+  first 16 hex digits of the sha256 of the sorted JSON of ``key`` with ``split`` and ``size`` added
+  (``key`` holds ``world_identity`` or whatever else identifies the source, plus what the cached
+  arrays depend on)."""
+  full = {**key, "split": split, "size": size}
+  digest = hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()[:16]
   return os.path.join(cache_dir, f"{prefix}_{split}_{size}_{digest}.npz")
 
 

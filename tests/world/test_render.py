@@ -75,12 +75,14 @@ def test_cache_file_names_the_split_and_hashes_the_key(monkeypatch, tmp_path):
   # One naming for every world-keyed cache (tokenizer clips, ego-MLP and SFT arrays): the key's
   # order does not matter, any value in it does, the world version included.
   cfg = wconfig.get_world_config("tiny")
-  key = {"world": dataset.world_identity(cfg), "split": "train", "size": 8}
+  key = {"world": dataset.world_identity(cfg), "scene": True}
   path = dataset.cache_file(str(tmp_path), "ego", "train", 8, key)
   assert os.path.dirname(path) == str(tmp_path) and os.path.basename(path).startswith("ego_train_8_")
   assert path.endswith(".npz") and len(os.path.basename(path)) == len("ego_train_8_.npz") + 16
   assert dataset.cache_file(str(tmp_path), "ego", "train", 8, dict(reversed(key.items()))) == path
-  assert dataset.cache_file(str(tmp_path), "ego", "train", 8, {**key, "size": 9}) != path
+  assert dataset.cache_file(str(tmp_path), "ego", "train", 8, {**key, "scene": False}) != path
+  # The split and size are in the hash too, not only in the name's prefix.
+  assert os.path.basename(dataset.cache_file(str(tmp_path), "ego", "test", 8, key))[-20:] != path[-20:]
   monkeypatch.setattr(dataset, "WORLD_VERSION", dataset.WORLD_VERSION + 1)
   newer = {**key, "world": dataset.world_identity(cfg)}
   assert dataset.cache_file(str(tmp_path), "ego", "train", 8, newer) != path
