@@ -340,6 +340,26 @@ def distributed_settings(environ: Mapping[str, str] | None = None) -> dict[str, 
   return out
 
 
+def set_cpu_devices(n: int) -> None:
+  """Split this host's CPU into ``n`` XLA devices (``jax_num_cpu_devices``; the ``--cpu-devices`` flag).
+
+  The default mesh then puts them all on ``data``: each device runs its share of a batch on its own
+  thread, which on a small CPU host keeps the cores busier than one device's intra-op threads (the
+  `small` Dynamics-CoT SFT step: 244-315 ms with 2 devices against 272-334 ms with one, 6-16% less in
+  each of five alternating pairs on the 2-core machine). Accelerator platforms are unaffected. Call
+  before anything touches a device.
+  """
+  if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    raise ValueError(f"--cpu-devices: expected an int >= 1, got {n!r}")
+  try:
+    jax.config.update("jax_num_cpu_devices", n)
+  except RuntimeError as e:  # JAX refuses once a backend has started
+    raise RuntimeError(f"--cpu-devices {n}: the XLA backend of this process has already started (something "
+                       f"made a jax array before the command line was read), so its CPU device count is "
+                       f"fixed; set XLA_FLAGS=--xla_force_host_platform_device_count={n} in the "
+                       f"environment instead") from e
+
+
 def initialize_distributed(environ: Mapping[str, str] | None = None) -> bool:
   """``jax.distributed.initialize`` when the environment asks for several processes; True if it did.
 

@@ -24,28 +24,34 @@ from dynvla_jax.world import roads
 from dynvla_jax.world import schema
 
 # Colours (RGB in [0, 1]).
-SKY_TOP = jnp.array([0.33, 0.52, 0.82])
-SKY_HORIZON = jnp.array([0.75, 0.84, 0.93])
-ASPHALT = jnp.array([0.33, 0.33, 0.35])
-PARKING = jnp.array([0.27, 0.27, 0.28])
-KERB = jnp.array([0.72, 0.72, 0.70])
-PAVEMENT = jnp.array([0.58, 0.56, 0.53])
-GRASS = jnp.array([0.27, 0.45, 0.20])
-WHITE = jnp.array([0.93, 0.93, 0.93])
-YELLOW = jnp.array([0.92, 0.78, 0.20])
-VEHICLE_PALETTE = jnp.array([[0.80, 0.10, 0.10], [0.10, 0.25, 0.70], [0.90, 0.90, 0.90], [0.15, 0.15, 0.15],
+def _const(values) -> np.ndarray:
+  """A float32 colour constant. NumPy, not jnp: a module-level jax array would start the XLA backend at
+  import, before a command line can set the CPU device count (``jax_num_cpu_devices``)."""
+  return np.asarray(values, np.float32)
+
+
+SKY_TOP = _const([0.33, 0.52, 0.82])
+SKY_HORIZON = _const([0.75, 0.84, 0.93])
+ASPHALT = _const([0.33, 0.33, 0.35])
+PARKING = _const([0.27, 0.27, 0.28])
+KERB = _const([0.72, 0.72, 0.70])
+PAVEMENT = _const([0.58, 0.56, 0.53])
+GRASS = _const([0.27, 0.45, 0.20])
+WHITE = _const([0.93, 0.93, 0.93])
+YELLOW = _const([0.92, 0.78, 0.20])
+VEHICLE_PALETTE = _const([[0.80, 0.10, 0.10], [0.10, 0.25, 0.70], [0.90, 0.90, 0.90], [0.15, 0.15, 0.15],
                              [0.55, 0.55, 0.58], [0.10, 0.50, 0.25], [0.85, 0.55, 0.10], [0.45, 0.20, 0.55]])
-CLOTHES = jnp.array([[0.85, 0.20, 0.20], [0.20, 0.45, 0.85], [0.95, 0.80, 0.20], [0.20, 0.65, 0.30],
+CLOTHES = _const([[0.85, 0.20, 0.20], [0.20, 0.45, 0.85], [0.95, 0.80, 0.20], [0.20, 0.65, 0.30],
                      [0.90, 0.45, 0.10], [0.75, 0.25, 0.70], [0.95, 0.95, 0.95], [0.30, 0.80, 0.80]])
-GLASS = jnp.array([0.12, 0.16, 0.22])
-BRAKE_ON = jnp.array([1.0, 0.05, 0.05])
-BRAKE_OFF = jnp.array([0.40, 0.06, 0.06])
-INDICATOR_ON = jnp.array([1.0, 0.70, 0.0])
-INDICATOR_OFF = jnp.array([0.45, 0.32, 0.10])
-LAMP_ON = jnp.array([[1.0, 0.1, 0.1], [1.0, 0.8, 0.0], [0.1, 1.0, 0.3]])  # red, yellow, green
-LAMP_OFF = jnp.array([0.12, 0.12, 0.12])
-POLE = jnp.array([0.35, 0.35, 0.38])
-CONE = jnp.array([1.0, 0.45, 0.0])
+GLASS = _const([0.12, 0.16, 0.22])
+BRAKE_ON = _const([1.0, 0.05, 0.05])
+BRAKE_OFF = _const([0.40, 0.06, 0.06])
+INDICATOR_ON = _const([1.0, 0.70, 0.0])
+INDICATOR_OFF = _const([0.45, 0.32, 0.10])
+LAMP_ON = _const([[1.0, 0.1, 0.1], [1.0, 0.8, 0.0], [0.1, 1.0, 0.3]])  # red, yellow, green
+LAMP_OFF = _const([0.12, 0.12, 0.12])
+POLE = _const([0.35, 0.35, 0.38])
+CONE = _const([1.0, 0.45, 0.0])
 
 # Object kinds inside the renderer (agents use schema types; the traffic light adds two kinds).
 KIND_POLE, KIND_SIGNAL = 10, 11
@@ -55,8 +61,8 @@ SIGNAL_BOTTOM = 5.0  # m
 
 # Ground materials: one palette gather per pixel instead of many 3-channel selects.
 (M_GRASS, M_ASPHALT, M_PAVEMENT, M_KERB, M_PARKING, M_STALL) = range(6)
-GROUND_PALETTE = jnp.stack([GRASS, ASPHALT, PAVEMENT, KERB, PARKING, WHITE * 0.8])
-GROUND_TEXTURE = jnp.array([0.15, 0.06, 0.05, 0.0, 0.05, 0.0])  # texture amplitude per material
+GROUND_PALETTE = np.stack([GRASS, ASPHALT, PAVEMENT, KERB, PARKING, WHITE * np.float32(0.8)])
+GROUND_TEXTURE = _const([0.15, 0.06, 0.05, 0.0, 0.05, 0.0])  # texture amplitude per material
 
 
 def _road_query(road: roads.RoadMap, pts: jax.Array):
@@ -182,11 +188,11 @@ def _visible(obj: jax.Array, origin: jax.Array, heading: jax.Array, n: int) -> j
 
 
 # Object materials: an index into one palette per pixel.
-OBJECT_PALETTE = jnp.concatenate([
+OBJECT_PALETTE = np.concatenate([
     VEHICLE_PALETTE,  # 0..7
     CLOTHES,  # 8..15
-    jnp.stack([GLASS, BRAKE_ON, BRAKE_OFF, INDICATOR_ON, INDICATOR_OFF, jnp.array([0.95, 0.95, 0.85]),
-               jnp.array([0.15, 0.17, 0.30]), jnp.array([0.85, 0.68, 0.55]), CONE, WHITE, POLE]),  # 16..26
+    np.stack([GLASS, BRAKE_ON, BRAKE_OFF, INDICATOR_ON, INDICATOR_OFF, _const([0.95, 0.95, 0.85]),
+              _const([0.15, 0.17, 0.30]), _const([0.85, 0.68, 0.55]), CONE, WHITE, POLE]),  # 16..26
     LAMP_ON, LAMP_OFF[None],  # 27..29 red, yellow, green; 30 off
 ])
 (O_GLASS, O_BRAKE_ON, O_BRAKE_OFF, O_IND_ON, O_IND_OFF, O_HEADLAMP, O_LEGS, O_SKIN, O_CONE, O_WHITE,
@@ -224,7 +230,7 @@ def _object_colour(kind, color, brake, signal, light_state, axis, sign, local, s
   mat = jnp.where(kind == KIND_POLE, O_POLE, mat)
   mat = jnp.where(kind == KIND_SIGNAL, signal_mat, mat)
   emissive = ((kind == schema.VEHICLE) & lit_lamp) | ((kind == KIND_SIGNAL) & lit)
-  return OBJECT_PALETTE[mat] * jnp.where(emissive, 1.0, shade)[..., None]
+  return jnp.asarray(OBJECT_PALETTE)[mat] * jnp.where(emissive, 1.0, shade)[..., None]
 
 
 def horizon_row(cfg: wconfig.WorldConfig) -> int:

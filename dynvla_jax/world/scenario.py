@@ -14,6 +14,7 @@ from __future__ import annotations
 from flax import struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dynvla_jax.world import agents
 from dynvla_jax.world import config as wconfig
@@ -26,7 +27,7 @@ from dynvla_jax.world.vehicle import EGO_FRONT_LENGTH
  SLOT_STATIC) = range(10)
 NUM_STATIC = 3  # slots SLOT_STATIC .. SLOT_STATIC + 2 (more slots, if max_agents > 12, stay empty)
 FAM = {name: i for i, name in enumerate(wconfig.FAMILIES)}
-INF = jnp.float32(jnp.inf)
+INF = np.float32(np.inf)  # NumPy: a jax scalar here would start the XLA backend at import
 EGO_START_S = 40.0  # ego's arc length on road 0 at the first simulated state
 ROUTE_BACK = 20.0  # route starts this far behind the ego's first state
 JUNCTION_MARGIN = 6.0  # the junction plaza extends this far beyond the roads' overlap

@@ -1,6 +1,9 @@
 """Config machinery: overrides (dotted and leaf), type parsing, errors naming valid keys, presets, CLI."""
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -70,3 +73,35 @@ def test_parse_cli():
     config_lib.parse_cli(["--workdir", "/tmp/x", "nope=1"], stage.PRESETS)
   with pytest.raises(ValueError, match="key=value"):
     config_lib.parse_cli(["--workdir", "/tmp/x", "nope"], stage.PRESETS)
+
+
+_CPU_DEVICES_CHILD = """
+import experiments.closed_loop, experiments.ego_mlp, experiments.evaluate, experiments.pipeline
+import experiments.rft, experiments.sft, experiments.tokenizer, experiments.world
+from dynvla_jax.stages import sft
+from dynvla_jax.train import config as config_lib, sharding
+import jax
+
+args = config_lib.parse_cli(["--preset", "tiny", "--workdir", "W", "--cpu-devices", "2"], sft.PRESETS)
+print("mesh", dict(args.mesh.shape), jax.device_count())
+try:
+  sharding.set_cpu_devices(4)
+except RuntimeError as e:
+  print("late:", e)
+"""
+
+
+def test_cpu_devices_splits_the_cpu_and_no_import_starts_the_backend_first():
+  """--cpu-devices only works if nothing made a jax array before the command line is read: importing
+  every experiment (world, renderer, scorer, models) must leave the backend unstarted. Once it has
+  started, the count is fixed and the error says so."""
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  out = subprocess.run([sys.executable, "-c", _CPU_DEVICES_CHILD], cwd=root, env={**env, "JAX_PLATFORMS": "cpu"},
+                       capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-3000:]
+  assert "mesh {'data': 2, 'fsdp': 1} 2" in out.stdout
+  assert "late: --cpu-devices 4: the XLA backend of this process has already started" in out.stdout
+  assert "XLA_FLAGS=--xla_force_host_platform_device_count=4" in out.stdout
+  with pytest.raises(ValueError, match=r"--cpu-devices: expected an int >= 1, got 0"):
+    config_lib.parse_cli(["--workdir", "/tmp/x", "--cpu-devices", "0"], stage.PRESETS)
