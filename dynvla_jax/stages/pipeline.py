@@ -13,7 +13,8 @@ starting as soon as the stages it ``needs`` have finished (``--jobs 2``, the def
     rft_none/       GRPO on sft_none                          rft_dynamics/   GRPO on sft_dynamics (DynVLA)
     evaluation/     every trained row and the baselines on the test split (table.md, figures)
     closed_loop/    Bench2Drive-style closed loop on held-out routes: the expert and constant velocity
-                    (baselines/, a stage of their own, needing nothing trained), DynVLA (policy/), one table
+                    (baselines/, a stage of their own, needing nothing trained), the no-CoT RFT (rft_none/,
+                    also its own stage), DynVLA (policy/), one table
     report.md       the paper's tables for this run, with figures/ beside it; summary.json
 
 State lives in ``workdir/pipeline.json``: a finished stage is skipped on a rerun (unless its config
@@ -62,7 +63,7 @@ GROUPS: tuple[str, ...] = ("tokenizer", "sft", "sft_none", "sft_dynamics", "ego_
 EXPECTED_SECONDS: dict[str, dict[str, float]] = {
     "tiny": {"world": 10, "tokenizer": 25, "fast": 3, "tokens": 5, "sft_none": 25, "sft_dynamics": 30,
              "ego_mlp": 10, "rft_none": 25, "rft_dynamics": 30, "evaluation": 25,
-             "closed_loop_baselines": 30, "closed_loop": 45, "report": 5},
+             "closed_loop_baselines": 30, "closed_loop_none": 20, "closed_loop": 45, "report": 5},
     # The 8a33de9 `make run`, one stage at a time; the closed loop split as its rows took in the 86ef2cb
     # `make run` (routes built 30 s, expert 51 s, constant velocity 1 s, DynVLA 164 s, GIFs); the evaluation
     # with the CoT oracle of the two Dynamics-CoT rows (87 s beside the closed loop in the 9840773 run).
@@ -273,16 +274,28 @@ def _closed_loop_baselines(ctx: Context) -> dict[str, Any]:
   return _scores(closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", "baselines")))
 
 
+def _closed_loop_none(ctx: Context) -> dict[str, Any]:
+  """The no-CoT RFT policy on the closed loop's routes (no GIF), so the table can set DynVLA beside the
+  same recipe without the Dynamics CoT; its own stage, so it drives while DynVLA's RFT still trains."""
+  from dynvla_jax import closed_loop
+  from dynvla_jax.stages import evaluate
+  return _scores(closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", "rft_none"), methods=(),
+                                 policy=ctx.path("rft_none"), policy_name=evaluate.row_name("rft_none"),
+                                 gif=False))
+
+
 def _closed_loop(ctx: Context) -> dict[str, Any]:
-  """Bench2Drive-style closed loop: DynVLA (Dynamics CoT + RFT) on the same routes as the baselines,
-  one table of the three in ``closed_loop/``."""
+  """Bench2Drive-style closed loop: DynVLA (Dynamics CoT + RFT) on the same routes as the baselines and
+  the no-CoT RFT, one table of the four in ``closed_loop/``."""
   from dynvla_jax import closed_loop
   from dynvla_jax.stages import evaluate
   policy = closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", "policy"), methods=(),
                            policy=ctx.path("rft_dynamics"), policy_name=evaluate.row_name("rft_dynamics"))
-  with open(ctx.path("closed_loop", "baselines", "summary.json")) as f:
-    baselines = json.load(f)
-  return _scores(closed_loop.merge([baselines, policy], ctx.path("closed_loop")))
+  earlier = []
+  for part in ("baselines", "rft_none"):
+    with open(ctx.path("closed_loop", part, "summary.json")) as f:
+      earlier.append(json.load(f))
+  return _scores(closed_loop.merge([earlier[0], earlier[1], policy], ctx.path("closed_loop")))
 
 
 def _report(ctx: Context) -> dict[str, Any]:
@@ -349,12 +362,15 @@ STAGES: tuple[Stage, ...] = (
     Stage("evaluation", "evaluation on the test split", _evaluation, None, outputs=("evaluation/summary.json",),
           needs=POLICY_RUNS + ("ego_mlp",)),
     # The expert and constant velocity need nothing trained: they drive in a lane the policy stages leave
-    # free (after FAST, so not beside the world stage, which shares the cores worst), and the closed loop
-    # after DynVLA's RFT drives DynVLA alone.
+    # free (after FAST, so not beside the world stage, which shares the cores worst); the no-CoT RFT drives
+    # as soon as it is trained (the no-CoT chain finishes first, so beside DynVLA's RFT), and the closed
+    # loop after DynVLA's RFT drives DynVLA alone.
     Stage("closed_loop_baselines", "closed loop: expert and constant velocity", _closed_loop_baselines,
           closed_loop_config, outputs=("closed_loop/baselines/summary.json",), needs=(), after=("fast",)),
+    Stage("closed_loop_none", "closed loop: the no-CoT RFT", _closed_loop_none, closed_loop_config,
+          outputs=("closed_loop/rft_none/summary.json",), needs=("rft_none",)),
     Stage("closed_loop", "closed-loop driving (Bench2Drive-style)", _closed_loop, None,
-          outputs=("closed_loop/summary.json",), needs=("rft_dynamics", "closed_loop_baselines")),
+          outputs=("closed_loop/summary.json",), needs=("rft_dynamics", "closed_loop_baselines", "closed_loop_none")),
     Stage("report", "report", _report, None, inputs=lambda c: _ablation_digests(c.workdir),
           outputs=("report.md",)),
 )

@@ -91,6 +91,20 @@ def order_findings(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
   return out
 
 
+def closed_loop_findings(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
+  """The Dynamics CoT's closed-loop comparison (``closed_loop`` summary rows, by table name): DynVLA's
+  Driving Score and Success Rate against the no-CoT RFT's on the same routes, when both drove."""
+  from dynvla_jax.stages import evaluate
+  ours, theirs = (rows.get(evaluate.row_name(m)) for m in ("rft_dynamics", "rft_none"))
+  if not ours or not theirs:
+    return []
+  a, b = ours["driving_score"], theirs["driving_score"]
+  sa, sb = pair(a, b)
+  return [f"- Dynamics CoT helps after RFT, closed loop: Driving Score {sa} vs {sb} (Success Rate "
+          f"{ours['success_rate']:.1f}% vs {theirs['success_rate']:.1f}%; "
+          f"{'holds' if a > b else 'does NOT hold in this run'}; the paper: it helps)."]
+
+
 def oracle_findings(oracles: Sequence[Mapping[str, Any]]) -> list[str]:
   """One sentence per policy: how far the true CoT lifts its PDMS over its own and another scene's."""
   out = []
@@ -222,6 +236,9 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
   if closed and closed.get("rows"):
     from dynvla_jax import closed_loop
     lines += ["## Closed loop (Bench2Drive-style, `closed_loop/`)", "", closed_loop.table_markdown(closed), ""]
+    found = closed_loop_findings(closed["rows"])
+    if found:
+      lines += [*found, ""]
   from dynvla_jax.stages import ablate
   studies = [(name, load_json(os.path.join(workdir, ablate.ABLATIONS, f"{name}.json"))) for name in ablate.STUDIES]
   studies = [(name, st) for name, st in studies if st]
@@ -275,5 +292,6 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
   if closed and closed.get("rows"):
     summary["closed_loop"] = {name: {k: r[k] for k in ("driving_score", "success_rate", "abilities") if k in r}
                               for name, r in closed["rows"].items()}
+    summary["closed_loop_findings"] = closed_loop_findings(closed["rows"])
   files.atomic_write_text(os.path.join(workdir, "summary.json"), json.dumps(summary, indent=2))
   return path

@@ -203,8 +203,9 @@ def test_the_real_stages_need_what_they_read():
   assert up["tokenizer"] == ["world"] and "fast" in {s.name: s for s in pipeline.STAGES}["tokenizer"].after
   assert "tokenizer" not in up["sft_none"] and "tokenizer" not in up["ego_mlp"]
   assert "tokenizer" not in up["rft_none"] and "tokens" in up["sft_dynamics"]
-  assert up["closed_loop"] == ["world", "tokenizer", "fast", "tokens", "sft_dynamics", "rft_dynamics",
-                               "closed_loop_baselines"]
+  assert up["closed_loop"] == ["world", "tokenizer", "fast", "tokens", "sft_none", "sft_dynamics", "rft_none",
+                               "rft_dynamics", "closed_loop_baselines", "closed_loop_none"]
+  assert up["closed_loop_none"] == ["world", "fast", "sft_none", "rft_none"]  # not DynVLA's chain
   assert up["closed_loop_baselines"] == []  # it waits for FAST (``after``) but reads nothing trained
   assert set(up["evaluation"]) == set(pipeline.STAGE_NAMES[:pipeline.STAGE_NAMES.index("evaluation")])
   assert set(up["report"]) == set(pipeline.STAGE_NAMES) - {"report"}

@@ -184,6 +184,17 @@ def test_findings_say_where_the_papers_order_fails():
   found = report.order_findings(rows)
   assert "- Dynamics CoT helps after RFT: 78.196 vs 78.199 PDMS (does NOT hold in this run; the paper: it helps)." in found
   assert found[-1] == "- Dynamics CoT + RFT (78.196) is NOT the best trained row in this run: rft_none scores 78.199."
+  # Closed loop: DynVLA against the no-CoT RFT on the same routes, by the table's row names.
+  closed = {"Expert (privileged)": {"driving_score": 99.0, "success_rate": 97.5},
+            evaluate.row_name("rft_dynamics"): {"driving_score": 53.5, "success_rate": 31.25},
+            evaluate.row_name("rft_none"): {"driving_score": 37.7, "success_rate": 20.0}}
+  assert report.closed_loop_findings(closed) == [
+      "- Dynamics CoT helps after RFT, closed loop: Driving Score 53.5 vs 37.7 (Success Rate 31.2% vs 20.0%; "
+      "holds; the paper: it helps)."]
+  closed[evaluate.row_name("rft_none")]["driving_score"] = 60.0
+  assert "does NOT hold in this run" in report.closed_loop_findings(closed)[0]
+  del closed[evaluate.row_name("rft_none")]
+  assert report.closed_loop_findings(closed) == []  # only DynVLA drove: nothing to compare
 
 
 def test_report_from_stage_outputs(tmp_path):
