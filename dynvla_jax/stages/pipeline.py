@@ -63,13 +63,15 @@ GROUPS: tuple[str, ...] = ("tokenizer", "sft", "sft_none", "sft_dynamics", "ego_
 EXPECTED_SECONDS: dict[str, dict[str, float]] = {
     "tiny": {"world": 10, "tokenizer": 25, "fast": 3, "tokens": 5, "sft_none": 25, "sft_dynamics": 30,
              "ego_mlp": 10, "rft_none": 25, "rft_dynamics": 30, "evaluation": 25,
-             "closed_loop_baselines": 30, "closed_loop_none": 20, "closed_loop": 45, "report": 5},
+             "closed_loop_baselines": 30, "closed_loop_none": 15, "closed_loop": 45, "report": 5},
     # The 8a33de9 `make run`, one stage at a time; the closed loop split as its rows took in the 86ef2cb
     # `make run` (routes built 30 s, expert 51 s, constant velocity 1 s, DynVLA 164 s, GIFs); the evaluation
-    # with the CoT oracle of the two Dynamics-CoT rows (87 s beside the closed loop in the 9840773 run).
+    # with the CoT oracle of the two Dynamics-CoT rows (87 s beside the closed loop in the 9840773 run); the
+    # no-CoT RFT's closed loop (no GIF) as it took alone on the bffbd7e run's workdir (64 s; at tiny the
+    # same share of the closed loop's time).
     "small": {"world": 64, "tokenizer": 781, "fast": 53, "tokens": 75, "sft_none": 477, "sft_dynamics": 578,
               "ego_mlp": 39, "rft_none": 278, "rft_dynamics": 377, "evaluation": 55,
-              "closed_loop_baselines": 92, "closed_loop": 191, "report": 10},
+              "closed_loop_baselines": 92, "closed_loop_none": 64, "closed_loop": 191, "report": 10},
 }
 
 
