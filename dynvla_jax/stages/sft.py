@@ -258,8 +258,8 @@ def _tiny() -> SFTConfig:
 
 
 def _small() -> SFTConfig:
-  """The CPU demo (target <= 8 minutes per run on 2 cores; 7:57 / 9:38 without / with Dynamics CoT on a slow
-  2-core machine at 8a33de9, world generation included)."""
+  """The CPU demo (target <= 8 minutes per run on 2 cores, not met: the Dynamics-CoT run alone with every
+  cache present took 8:35, or 8:14 with --cpu-devices 2, on 2026-12-23; README, "What to expect")."""
   # Trained from scratch, a small model needs a larger step than the paper's 1e-4 (which fine-tunes a
   # pretrained 8B model): 1e-3 with the paper's schedule shape. Batch 16: in a fixed CPU budget more
   # updates beat bigger batches (1500 x 16 trains in ~6 min at ~4.5 steps/s).
