@@ -276,28 +276,30 @@ def _closed_loop_baselines(ctx: Context) -> dict[str, Any]:
   return _scores(closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", "baselines")))
 
 
+def _drive(ctx: Context, run: str, out: str, gif: bool = True) -> dict[str, Any]:
+  """The trained policy of ``run`` on the closed loop's routes, its summary in ``closed_loop/<out>/``."""
+  from dynvla_jax import closed_loop
+  from dynvla_jax.stages import evaluate
+  return closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", out), methods=(), policy=ctx.path(run),
+                         policy_name=evaluate.row_name(run), gif=gif)
+
+
 def _closed_loop_none(ctx: Context) -> dict[str, Any]:
   """The no-CoT RFT policy on the closed loop's routes (no GIF), so the table can set DynVLA beside the
   same recipe without the Dynamics CoT; its own stage, so it drives while DynVLA's RFT still trains."""
-  from dynvla_jax import closed_loop
-  from dynvla_jax.stages import evaluate
-  return _scores(closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", "rft_none"), methods=(),
-                                 policy=ctx.path("rft_none"), policy_name=evaluate.row_name("rft_none"),
-                                 gif=False))
+  return _scores(_drive(ctx, "rft_none", "rft_none", gif=False))
 
 
 def _closed_loop(ctx: Context) -> dict[str, Any]:
   """Bench2Drive-style closed loop: DynVLA (Dynamics CoT + RFT) on the same routes as the baselines and
   the no-CoT RFT, one table of the four in ``closed_loop/``."""
   from dynvla_jax import closed_loop
-  from dynvla_jax.stages import evaluate
-  policy = closed_loop.run(closed_loop_config(ctx), ctx.path("closed_loop", "policy"), methods=(),
-                           policy=ctx.path("rft_dynamics"), policy_name=evaluate.row_name("rft_dynamics"))
+  policy = _drive(ctx, "rft_dynamics", "policy")
   earlier = []
   for part in ("baselines", "rft_none"):
     with open(ctx.path("closed_loop", part, "summary.json")) as f:
       earlier.append(json.load(f))
-  return _scores(closed_loop.merge([earlier[0], earlier[1], policy], ctx.path("closed_loop")))
+  return _scores(closed_loop.merge([*earlier, policy], ctx.path("closed_loop")))
 
 
 def _report(ctx: Context) -> dict[str, Any]:
