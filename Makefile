@@ -32,10 +32,11 @@ $(VSTAMP): pyproject.toml
 verify: $(VSTAMP)
 	$(VPY) -m pytest -q -s tests_verify
 
-# Two pytest-xdist workers, a test file each at a time (module fixtures stay in one process).
+# Two pytest-xdist workers, a test file each at a time (module fixtures stay in one process), with
+# glibc's malloc tunables for XLA:CPU (dynvla_jax/hostenv.py; `python -m experiments.X` sets them itself).
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	GLIBC_TUNABLES="$$($(PY) -m dynvla_jax.hostenv)" $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 run: $(STAMP)
 	$(PY) -m experiments.pipeline --preset $(PRESET) --workdir $(WORKDIR)
