@@ -13,7 +13,6 @@ object with every round and the medians (also written to ``--out``). A benchmark
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -23,74 +22,42 @@ import subprocess
 import sys
 import time
 
-
-def synthetic_task(preset: str, cot: str, seed: int = 0):
-  """The SFT task of ``preset`` on random data of its shapes: (config, task)."""
-  import numpy as np
-
-  from dynvla_jax.actions import fast, synthetic
-  from dynvla_jax.models import dynamics_tokenizer as dt
-  from dynvla_jax.policy import vocab as vocab_lib
-  from dynvla_jax.stages import sft
-  from dynvla_jax.world import text
-
-  cfg = sft.get_config(preset, cot=cot)
-  w = cfg.world_config()
-  tok = fast.fit(synthetic.trajectories(2048, seed=seed), cfg.fast)
-  tok_cfg = dt.TokenizerConfig()
-  vocab = vocab_lib.Vocab.create(tok_cfg, tok, len(text.WORDS), cfg.k)
-  rng = np.random.default_rng(seed)
-  n, words = 256, cfg.model.text_len - 1
-  actions, num_actions = tok.encode_batch(synthetic.trajectories(n, seed=seed + 1))
-  low, high = tok_cfg.token_range()  # per-slot id ranges of the 8 dynamics tokens of one step
-  slots = w.k_max * tok_cfg.num_tokens
-  dynamics = rng.integers(np.tile(low, w.k_max), np.tile(high, w.k_max), (n, slots)).astype(np.int32)
-  cells = (w.bev_height // cfg.loss.aux_bev_grid) * (w.bev_width // cfg.loss.aux_bev_grid) * cfg.loss.aux_bev_frames
-  aux = (rng.random((n, cells)) < 0.1).astype(np.uint8) if cfg.loss.aux_bev > 0 else None
-  data = sft.SFTData(
-      images=rng.integers(0, 256, (n, 2, w.image_height, w.image_width, 3), np.uint8),
-      instruction=rng.integers(0, len(text.WORDS), (n, words)).astype(np.int32),
-      ego_state=rng.normal(size=(n, 5)).astype(np.float32),
-      trajectory=np.zeros((n, 8, 3), np.float32), family=np.zeros(n, np.int32),
-      dynamics=dynamics if cfg.k else np.zeros_like(dynamics),
-      actions=actions, num_actions=num_actions, aux=aux)
-  model_cfg = dataclasses.replace(cfg.model, vocab_size=vocab.size, max_len=vocab.max_len,
-                                  aux_outputs=0 if aux is None else aux.shape[1])
-  return cfg, sft.make_task(cfg, data, vocab, model_cfg, {})
+from dynvla_jax import hostenv
 
 
 def child(args) -> dict:
   """Time the train step in this process (run by the parent with or without the tunables)."""
   import jax
 
+  from dynvla_jax.stages import synthetic
   from dynvla_jax.train import optimizer, sharding
   from dynvla_jax.train import state as state_lib
 
-  cfg, task = synthetic_task(args.preset, args.cot)
+  cfg, _, task = synthetic.sft_task(args.preset, cot=args.cot)
   tx = optimizer.make(cfg.optim, cfg.loop.steps)
   lr = optimizer.schedule(cfg.optim, cfg.loop.steps)
   mesh = sharding.make_mesh()
   state, shard = state_lib.init_train_state(task.init, tx, jax.random.key(0), mesh)
   step = state_lib.jit_train_step(state_lib.make_train_step(task.loss, tx, lr, task.post_update), shard, mesh)
-  batches = [sharding.shard_batch(task.batch(s), mesh) for s in range(4)]
+  batches = [sharding.shard_batch(task.batch(s), mesh) for s in range(2)]
   key = jax.random.key(1)
   for i in range(3):  # compile and warm up
-    state, m = step(state, batches[i % 4], key)
+    state, m = step(state, batches[i % 2], key)
   jax.block_until_ready(m)
   r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
   for i in range(args.steps):
-    state, m = step(state, batches[i % 4], key)
+    state, m = step(state, batches[i % 2], key)
   jax.block_until_ready((state, m))
   dt_s, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
   n = args.steps
-  return {"glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""), "ms_per_step": 1000 * dt_s / n,
+  return {"glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""), "loss": float(m["loss"]),
+          "loss_terms": {t: float(m[t]) for t in task.loss_terms},
+          "ms_per_step": 1000 * dt_s / n,
           "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / n,
           "sys_s_per_step": (r1.ru_stime - r0.ru_stime) / n, "user_s_per_step": (r1.ru_utime - r0.ru_utime) / n}
 
 
 def run_child(argv: list[str], tuned: bool) -> dict:
-  from dynvla_jax import hostenv
-
   env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", hostenv.OPT_OUT)}
   if tuned:
     env["GLIBC_TUNABLES"] = hostenv.tunables_value()
@@ -117,8 +84,6 @@ def main(argv=None) -> dict | None:
   if args.child:
     print(json.dumps(child(args)))
     return None
-  from dynvla_jax import hostenv
-
   if not hostenv.applies({}):
     ap.error(f"the tunables need Linux with glibc; this is {sys.platform} with {platform.libc_ver()[0] or 'no glibc'}")
   child_argv = ["--preset", args.preset, "--cot", args.cot, "--steps", str(args.steps)]
@@ -126,7 +91,7 @@ def main(argv=None) -> dict | None:
   for _ in range(args.rounds):
     for name in ("tuned", "default"):
       rounds[name].append(run_child(child_argv, name == "tuned"))
-  med = {name: {k: statistics.median(r[k] for r in rs) for k in rs[0] if k != "glibc_tunables"}
+  med = {name: {k: statistics.median(r[k] for r in rs) for k in rs[0] if k not in ("glibc_tunables", "loss", "loss_terms")}
          for name, rs in rounds.items()}
   result = {"benchmark": "host_malloc", "preset": args.preset, "cot": args.cot, "steps": args.steps,
             "tunables": hostenv.tunables_value(), "median": med,

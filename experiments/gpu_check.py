@@ -96,53 +96,13 @@ def _tokenizer_bench(preset: str, mesh: Any, force_cpu: bool) -> StageBench:
                     lambda s: task.batch(s), b, b, tokens, None)
 
 
-def _policy_setup(preset: str, force_cpu: bool):
-  """SFT config, FAST tokenizer (on synthetic plans), vocabulary and policy config of ``preset``."""
-  from dynvla_jax.actions import fast, synthetic
-  from dynvla_jax.models import dynamics_tokenizer as dt
-  from dynvla_jax.policy import vocab as vocab_lib
-  from dynvla_jax.stages import sft, tokenizer as tok_stage
-  from dynvla_jax.world import text
-
-  cfg = sft.get_config(preset, **({"model.dtype": "bfloat16"} if force_cpu else {}))
-  fast_tok = fast.fit(synthetic.trajectories(512), cfg.fast)
-  tok_model = tok_stage.get_config(preset).model
-  layout = dt.TokenizerConfig(**{f: getattr(tok_model, f) for f in ("n_ego", "n_env", "m_ego", "m_env",
-                                                                    "decouple")})
-  vocab = vocab_lib.Vocab.create(layout, fast_tok, len(text.WORDS), cfg.k)
-  model_cfg = dataclasses.replace(cfg.model, vocab_size=vocab.size, max_len=vocab.max_len)
-  return cfg, fast_tok, vocab, model_cfg
-
-
-def _sft_data(cfg: Any, vocab: Any, fast_tok: Any, n: int, rng: np.random.Generator):
-  from dynvla_jax.actions import synthetic
-  from dynvla_jax.stages import sft
-  from dynvla_jax.world import text
-
-  w = cfg.world_config()
-  k_max = w.num_images - 2
-  slot = np.arange(k_max * vocab.tokens_per_step) % vocab.tokens_per_step
-  lo, hi = np.asarray(vocab.dyn_low)[slot], np.asarray(vocab.dyn_high)[slot]
-  traj = synthetic.trajectories(n, seed=1).astype(np.float32)
-  ids, lengths = fast_tok.encode_batch(traj.astype(np.float64))
-  return sft.SFTData(
-      images=rng.integers(0, 256, (n, 2, w.image_height, w.image_width, 3), dtype=np.uint8),
-      instruction=rng.integers(0, len(text.WORDS), (n, text.MAX_WORDS)).astype(np.int32),
-      ego_state=rng.normal(size=(n, 5)).astype(np.float32), trajectory=traj,
-      family=np.zeros(n, np.int32), dynamics=(lo + rng.integers(0, 1 << 30, (n, len(slot))) % (hi - lo)
-                                              ).astype(np.int32),
-      actions=ids, num_actions=lengths)
-
-
 def _sft_bench(preset: str, mesh: Any, force_cpu: bool) -> StageBench:
   from dynvla_jax.models import policy as policy_lib
-  from dynvla_jax.stages import sft
+  from dynvla_jax.stages import synthetic
   from dynvla_jax.train import optimizer, state as state_lib
 
-  cfg, fast_tok, vocab, model_cfg = _policy_setup(preset, force_cpu)
+  cfg, model_cfg, task = synthetic.sft_task(preset, bf16=force_cpu)
   b = cfg.loop.batch_size
-  data = _sft_data(cfg, vocab, fast_tok, 2 * b, np.random.default_rng(0))
-  task = sft.make_task(cfg, data, vocab, model_cfg, {})
   tx = optimizer.make(cfg.optim, cfg.loop.steps)
   n = _nonembedding_params(policy_lib.abstract_params(model_cfg))
   tokens = b * model_cfg.cache_len  # prefix + targets
@@ -171,10 +131,10 @@ def _zero_scenes(w: Any, size: int) -> Any:
 def _rft_bench(preset: str, mesh: Any, force_cpu: bool) -> StageBench:
   from dynvla_jax.actions import fast_jax
   from dynvla_jax.models import policy as policy_lib
-  from dynvla_jax.stages import rft, sft
+  from dynvla_jax.stages import rft, sft, synthetic
   from dynvla_jax.train import optimizer, sharding, state as state_lib
 
-  cfg, fast_tok, vocab, model_cfg = _policy_setup(preset, force_cpu)
+  cfg, fast_tok, vocab, model_cfg = synthetic.policy_setup(preset, force_cpu)
   rcfg = rft.get_config(preset)
   b, g = rcfg.loop.batch_size, rcfg.grpo.group
   contexts = rft.Contexts.from_samples(_zero_scenes(cfg.world_config(), 2 * b))

@@ -100,18 +100,14 @@ def test_a_module_run_restarts_once_with_the_tunables(tmp_path):
   assert shell.stdout.strip() == FULL
 
 
-def test_the_benchmark_times_a_real_train_step(cot="dynamics"):
-  """benchmarks.host_malloc's synthetic SFT task trains (finite losses of the preset's terms)."""
+def test_the_benchmark_times_a_real_train_step():
+  """benchmarks.host_malloc's child trains the synthetic SFT task (a finite loss) and times it."""
   import argparse
-
-  import jax
-  import numpy as np
+  import math
 
   from benchmarks import host_malloc
 
-  cfg, task = host_malloc.synthetic_task("tiny", cot)
-  params, extra = task.init(jax.random.key(0))
-  loss, aux = jax.jit(task.loss)(params, extra, task.batch(0), jax.random.key(1))
-  assert np.isfinite(float(loss)) and set(task.loss_terms) <= set(aux["metrics"])
-  got = host_malloc.child(argparse.Namespace(preset="tiny", cot=cot, steps=2))
+  got = host_malloc.child(argparse.Namespace(preset="tiny", cot="dynamics", steps=2))
+  assert set(got["loss_terms"]) == {"loss/dyn", "loss/act"}
+  assert all(math.isfinite(v) for v in [got["loss"], *got["loss_terms"].values()])
   assert got["ms_per_step"] > 0 and got["minor_faults_per_step"] >= 0
