@@ -140,10 +140,22 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: boo
   tok_id = jnp.take_along_axis(safe, tok_idx, axis=1)
   within = jnp.clip(pos[None, :] - jnp.take_along_axis(start, tok_idx, axis=1), 0, t.token_sym.shape[1] - 1)
   ints = t.token_sym[tok_id, within]  # [B, n_sym]; garbage (maybe -1) only in invalid rows / the padding
-  # fast.FastTokenizer.dequantize, in float32.
-  coeff = (ints + t.min_int).astype(jnp.float32)
-  coeff = jnp.where(pos[None, :] < total[:, None], coeff, 0.0)  # relaxed: missing coefficients are 0
-  coeff = coeff.reshape(-1, fast.HORIZON, t.dims)
+  coeff = jnp.where(pos[None, :] < total[:, None], ints.astype(jnp.float32), -t.min_int)  # relaxed: 0
+  rep = dequantize(t, coeff)
+  finite = jnp.all(jnp.isfinite(rep), axis=(1, 2))
+  valid = valid & finite
+  traj = jnp.where(valid[:, None, None], rep, 0.0).astype(jnp.float32)
+  return traj, valid
+
+
+def dequantize(t: FastDecodeTables, symbols: jax.Array) -> jax.Array:
+  """Symbol values [B, 8 * D] (float; the symbol integers of decoded ids) -> poses [B, 8, 3].
+
+  ``fast.FastTokenizer.dequantize`` in float32: coefficient = symbol + min_int, divided by the scale,
+  inverse DCT, de-normalised (and summed over steps for the delta representation). A non-integer symbol
+  is a coefficient between two rounding steps (``DecodeConfig.expected_channels``).
+  """
+  coeff = (symbols.astype(jnp.float32) + t.min_int).reshape(-1, fast.HORIZON, t.dims)
   dct = jnp.asarray(fast.dct_matrix(fast.HORIZON), jnp.float32)
   # HIGHEST: the default float32 matmul precision on GPU / TPU (TF32 / bf16 passes, ~3 significant
   # digits) would put cm-level errors on 60 m plans.
@@ -151,10 +163,7 @@ def decode(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array, relaxed: boo
   rep = norm * t.halfrange + t.centre
   if t.representation == "delta":
     rep = jnp.cumsum(rep, axis=1)
-  finite = jnp.all(jnp.isfinite(rep), axis=(1, 2))
-  valid = valid & finite
-  traj = jnp.where(valid[:, None, None], rep, 0.0).astype(jnp.float32)
-  return traj, valid
+  return rep
 
 
 def symbol_counts(t: FastDecodeTables, ids: jax.Array, lengths: jax.Array) -> jax.Array:

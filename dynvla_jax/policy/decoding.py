@@ -18,6 +18,11 @@ measures the speed-up.
 Log-probs: ``logps[b, i]`` is log pi(y_i | prefix, y_<i) under the model's own distribution
 (temperature 1, no mask), i.e. exactly what a training step recomputes from the same params, which is
 what GRPO's importance ratio needs. Tokens after EOA are PAD with log-prob 0.
+
+Action means: ``action_mean[b, i]`` is the mean FAST id index (``id - vocab.action_offset``) under the
+same distribution renormalised over the action ids, whatever token was chosen there. Without BPE the
+index is the rounded DCT coefficient (``fast_jax.decode``), so this is the model's expected coefficient
+at that position, the "expected" readout of ``DecodeConfig.expected_channels`` (``planner.decode_plan``).
 """
 
 from __future__ import annotations
@@ -46,6 +51,11 @@ class DecodeConfig:
   # The temperature of the positions before the first action (BOD, the CoT, EOD, BOA); None: ``temperature``.
   # top-k / top-p apply to both segments.
   cot_temperature: float | None = None
+  # FAST channels (0 forward, 1 lateral, 2 heading of the ego-frame pose deltas) whose DCT coefficients
+  # the plan takes from the model's expected coefficient (``Generation.action_mean``) instead of the
+  # chosen id; the ids, the log-probs and the format check are unchanged. Needs FAST without BPE (one
+  # symbol per id, ``Planner`` checks). () = every coefficient is the chosen id's.
+  expected_channels: tuple[int, ...] = ()
 
   def __post_init__(self):
     if not 0.0 <= self.temperature <= 10.0:
@@ -57,6 +67,11 @@ class DecodeConfig:
       raise ValueError(f"DecodeConfig.top_k: expected an int >= 0, got {self.top_k!r}")
     if not 0.0 < self.top_p <= 1.0:
       raise ValueError(f"DecodeConfig.top_p: expected a float in (0, 1], got {self.top_p!r}")
+    ch = self.expected_channels
+    if (not isinstance(ch, tuple) or not all(isinstance(c, int) and c >= 0 for c in ch)
+        or len(set(ch)) != len(ch)):
+      raise ValueError(f"DecodeConfig.expected_channels: expected a tuple of distinct channel indices >= 0, "
+                       f"got {ch!r}")
 
 
 @struct.dataclass
@@ -66,6 +81,9 @@ class Generation:
   tokens: jax.Array  # int32 [..., L] y, PAD after EOA
   logps: jax.Array  # float32 [..., L] log pi(y_i | ...), 0 after EOA
   length: jax.Array  # int32 [...] tokens up to and including EOA (L if none)
+  # float32 [..., L] mean action-id index under pi(. | ...) over the action ids (module doc), 0 after
+  # EOA; None for sequences that were not generated here (``Planner.redecode``).
+  action_mean: jax.Array | None = None
 
 
 def choose(logits: jax.Array, key: jax.Array, config: DecodeConfig) -> jax.Array:
@@ -87,8 +105,15 @@ def choose(logits: jax.Array, key: jax.Array, config: DecodeConfig) -> jax.Array
   return jax.random.categorical(key, logits, axis=-1).astype(jnp.int32)
 
 
+def action_mean(logp_all: jax.Array, vocab: vocab_lib.Vocab) -> jax.Array:
+  """Mean action-id index [...] under log-probs [..., V] renormalised over the action ids."""
+  lp = jax.lax.dynamic_slice_in_dim(logp_all, vocab.action_offset, vocab.num_actions, axis=-1)
+  p = jax.nn.softmax(lp, axis=-1)
+  return jnp.sum(p * jnp.arange(vocab.num_actions, dtype=p.dtype), axis=-1)
+
+
 def _select(logits, position, remaining, done, key, vocab, config, prefix=None):
-  """The next token of every row, its model log-prob, and the updated bookkeeping.
+  """The next token of every row, its model log-prob, its action mean and the updated bookkeeping.
 
   ``prefix`` [N, P] (optional): at positions < P the token is ``prefix[:, position]`` instead of the
   model's choice (its log-prob is still the model's).
@@ -106,9 +131,10 @@ def _select(logits, position, remaining, done, key, vocab, config, prefix=None):
     token = jnp.where(position < prefix.shape[1], given, token)
   token = jnp.where(done, vocab_lib.PAD, token)
   logp = jnp.where(done, 0.0, jnp.take_along_axis(logp_all, token[:, None], axis=-1)[:, 0])
+  mean = jnp.where(done, 0.0, action_mean(logp_all, vocab))
   symbols = jnp.asarray(vocab.symbols_per_id())[token]
   remaining = remaining - jnp.where(done, 0, symbols)
-  return token, logp, remaining, done | (token == vocab_lib.EOA)
+  return token, logp, mean, remaining, done | (token == vocab_lib.EOA)
 
 
 def decode_from_cache(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vocab, logits: jax.Array,
@@ -142,23 +168,24 @@ def decode_from_cache(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vo
     return tuple(x.reshape((n,) + x.shape[2:]) for x in out)
 
   def cond(carry):
-    i, _, _, _, _, done, _ = carry
+    i, _, _, _, _, _, done, _ = carry
     return (i < length) & ~jnp.all(done)
 
   def body(carry):
-    i, logits, cache, tokens, logps, done, remaining = carry
-    token, logp, remaining, done = select(logits, i, remaining, done)
+    i, logits, cache, tokens, logps, means, done, remaining = carry
+    token, logp, mean, remaining, done = select(logits, i, remaining, done)
     tokens = jax.lax.dynamic_update_slice(tokens, token[:, None], (0, i))
     logps = jax.lax.dynamic_update_slice(logps, logp[:, None], (0, i))
+    means = jax.lax.dynamic_update_slice(means, mean[:, None], (0, i))
     logits, cache = model.apply({"params": params}, token, i, cache, vocab.num_symbols - remaining,
                                 method=policy_lib.Policy.step)
-    return i + 1, logits, cache, tokens, logps, done, remaining
+    return i + 1, logits, cache, tokens, logps, means, done, remaining
 
   carry = (jnp.zeros((), jnp.int32), logits, cache, jnp.full((n, length), vocab_lib.PAD, jnp.int32),
-           jnp.zeros((n, length), jnp.float32), jnp.zeros(n, bool),
+           jnp.zeros((n, length), jnp.float32), jnp.zeros((n, length), jnp.float32), jnp.zeros(n, bool),
            jnp.full(n, vocab.num_symbols, jnp.int32))
-  _, _, _, tokens, logps, _, _ = jax.lax.while_loop(cond, body, carry)
-  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens))
+  _, _, _, tokens, logps, means, _, _ = jax.lax.while_loop(cond, body, carry)
+  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens), action_mean=means)
 
 
 def sequence_length(tokens: jax.Array) -> jax.Array:
@@ -204,23 +231,25 @@ def generate_recompute(model: policy_lib.Policy, params: Any, vocab: vocab_lib.V
   length = vocab.max_len
 
   def cond(carry):
-    i, _, _, done, _ = carry
+    i, _, _, _, done, _ = carry
     return (i < length) & ~jnp.all(done)
 
   def body(carry):
-    i, tokens, logps, done, remaining = carry
+    i, tokens, logps, means, done, remaining = carry
     logits = model.apply({"params": params}, images, text, ego_state, tokens)  # [B, L, V]
     logits_i = jax.lax.dynamic_index_in_dim(logits, i, axis=1, keepdims=False)
-    token, logp, remaining, done = _select(logits_i, i, remaining, done, jax.random.fold_in(key, i), vocab,
-                                           config)
+    token, logp, mean, remaining, done = _select(logits_i, i, remaining, done, jax.random.fold_in(key, i),
+                                                 vocab, config)
     tokens = jax.lax.dynamic_update_slice(tokens, token[:, None], (0, i))
     logps = jax.lax.dynamic_update_slice(logps, logp[:, None], (0, i))
-    return i + 1, tokens, logps, done, remaining
+    means = jax.lax.dynamic_update_slice(means, mean[:, None], (0, i))
+    return i + 1, tokens, logps, means, done, remaining
 
   carry = (jnp.zeros((), jnp.int32), jnp.full((b, length), vocab_lib.PAD, jnp.int32),
-           jnp.zeros((b, length), jnp.float32), jnp.zeros(b, bool), jnp.full(b, vocab.num_symbols, jnp.int32))
-  _, tokens, logps, _, _ = jax.lax.while_loop(cond, body, carry)
-  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens))
+           jnp.zeros((b, length), jnp.float32), jnp.zeros((b, length), jnp.float32), jnp.zeros(b, bool),
+           jnp.full(b, vocab.num_symbols, jnp.int32))
+  _, tokens, logps, means, _, _ = jax.lax.while_loop(cond, body, carry)
+  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens), action_mean=means)
 
 
 def sequence_logps(model: policy_lib.Policy, params: Any, images: jax.Array, text: jax.Array,

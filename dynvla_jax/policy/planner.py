@@ -18,6 +18,13 @@ and a fallback trajectory, which the PDM Score then scores like any other plan:
 ``relaxed_fast``: FAST ids whose tokens hold too many or too few symbols are cut or zero-padded to a
 full plan (``fast_jax.decode(..., relaxed=True)``, openpi's pi0-FAST decoding) instead of being invalid;
 ``Plan.fast_exact`` still says which rows held exactly the right count.
+
+``DecodeConfig.expected_channels`` (the expected readout, not in the paper): the DCT coefficients of
+the named channels are the model's expected coefficient at their position (``Generation.action_mean``)
+instead of the chosen id's rounded one, so a plan can fall between FAST's rounding steps (at scale 5
+one step of the heading channel's DC coefficient turns the 4 s heading by 0.19 rad). The ids, and
+so the format check, the validity and the next tokens, are those chosen. Needs FAST without BPE, where
+id i is the symbol i; ``redecode`` has no distributions and reads the chosen ids.
 """
 
 from __future__ import annotations
@@ -87,19 +94,50 @@ class Plan:
   dynamics: Any  # int32 [..., K * 8] the predicted dynamics tokens (tokenizer ids)
 
 
+def check_expected_readout(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables,
+                           channels: tuple[int, ...]) -> None:
+  """ValueError unless ``channels`` can be read out as expectations: FAST without BPE, channels < D."""
+  if not channels:
+    return
+  if any(c >= tables.dims for c in channels):
+    raise ValueError(f"DecodeConfig.expected_channels: expected channels in [0, {tables.dims}) of the FAST "
+                     f"tokenizer, got {channels}")
+  sym = np.asarray(tables.token_sym)
+  one = (vocab.num_actions == tables.num_tokens and vocab.action_cap >= tables.num_symbols
+         and np.all(np.asarray(tables.token_len) == 1)
+         and np.array_equal(sym[:, 0], np.arange(tables.num_tokens)))
+  if not one:
+    raise ValueError("DecodeConfig.expected_channels: the expected readout needs FAST without BPE (one "
+                     "symbol per id, id i = symbol i; fast.bpe=false), but this policy's FAST ids merge "
+                     "symbols; set expected_channels=()")
+
+
 def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: decoding.Generation,
-                ego_state: jax.Array | None = None, fallback: str = "stand_still", relaxed: bool = False
-                ) -> Plan:
+                ego_state: jax.Array | None = None, fallback: str = "stand_still", relaxed: bool = False,
+                expected_channels: tuple[int, ...] = ()) -> Plan:
   """Format check + FAST decode of generated sequences (traceable, any leading dims).
 
   Invalid rows get ``fallback_plan(ego_state, fallback)``; ``ego_state`` [B, 5] (leading dim of the
-  batch) is needed for "brake". ``relaxed``: see the module docstring.
+  batch) is needed for "brake". ``relaxed`` and ``expected_channels`` (which needs ``gen.action_mean``
+  and ``check_expected_readout``): see the module docstring.
   """
   lead = gen.tokens.shape[:-1]
   parsed = vocab.parse(gen.tokens)
   flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])  # noqa: E731
   ids, lengths = flat(parsed["actions"]), flat(parsed["num_actions"])
   traj, ok = fast_jax.decode(tables, ids, lengths, relaxed)
+  if expected_channels:
+    if gen.action_mean is None:
+      raise ValueError("decode_plan: expected_channels needs Generation.action_mean (a generated sequence)")
+    n = tables.num_symbols
+    # Without BPE the i-th action id after BOA is symbol i of the plan; a row holding fewer ids (only
+    # when relaxed) keeps its decoded plan.
+    chosen = jnp.clip(ids[:, :n], 0, tables.num_tokens - 1).astype(jnp.float32)
+    means = flat(gen.action_mean)[:, vocab.action_start:vocab.action_start + n]
+    soft = np.isin(np.arange(n) % tables.dims, expected_channels)
+    expected = fast_jax.dequantize(tables, jnp.where(soft[None], means, chosen))
+    full = ok & (lengths >= n)
+    traj = jnp.where(full[:, None, None], expected, traj)
   exact = (fast_jax.symbol_counts(tables, ids, lengths) == tables.num_symbols).reshape(lead)
   traj, ok = traj.reshape(lead + traj.shape[1:]), ok.reshape(lead)
   valid = parsed["valid_format"] & ok
@@ -130,6 +168,7 @@ class Planner:
   def __post_init__(self):
     if self.fallback not in FALLBACKS:
       raise ValueError(f"Planner.fallback: expected one of {FALLBACKS}, got {self.fallback!r}")
+    check_expected_readout(self.vocab, self.tables, self.decode.expected_channels)
 
   def check(self, obs: Observation) -> None:
     c = self.config
@@ -194,7 +233,7 @@ def _plan_jit(config, vocab, decode, fallback, relaxed, params, tables, images, 
   model = policy_lib.Policy(config)
   gen = decoding.generate(model, params, vocab, images, text_ids(vocab, instruction), ego_state, key, decode,
                           prefix)
-  return decode_plan(vocab, tables, gen, ego_state, fallback, relaxed)
+  return decode_plan(vocab, tables, gen, ego_state, fallback, relaxed, decode.expected_channels)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))

@@ -178,7 +178,10 @@ def _small() -> RFTConfig:
   return RFTConfig(world_preset="small", grpo=GRPOConfig(group=8, temperature=1.5, temperature_without_cot=2.0),
                    data=RFTDataConfig(num_train=1024),
                    optim=config_lib.OptimConfig(peak_lr=2e-5, warmup_steps=20),
-                   loop=config_lib.LoopConfig(steps=400, batch_size=4, log_every=10, ckpt_every=100))
+                   loop=config_lib.LoopConfig(steps=400, batch_size=4, log_every=10, ckpt_every=100),
+                   # Scored with the SFT preset's expected readout (sft.SMALL_EXPECTED_CHANNELS), so that the
+                   # SFT and RFT rows of a table are decoded alike; rollouts read the sampled ids.
+                   eval=sft.SFTEvalConfig(expected_channels=sft.SMALL_EXPECTED_CHANNELS))
 
 
 def _base() -> RFTConfig:

@@ -154,6 +154,10 @@ class SFTEvalConfig:
   # Cut / zero-pad FAST ids holding the wrong symbol count (openpi's pi0-FAST "relaxed" decoding) instead
   # of the fallback. Off by default (FAST's own decoder is strict); the other setting is scored too.
   relaxed_fast: bool = False
+  # FAST channels whose coefficients the scored plans take from the model's expected coefficient
+  # (``DecodeConfig.expected_channels``: 0 forward, 1 lateral, 2 heading; needs FAST without BPE).
+  # () = the chosen ids alone (the paper). The summary also scores the chosen ids ("argmax_readout").
+  expected_channels: tuple[int, ...] = ()
 
   def __post_init__(self):
     if self.fallback not in planner_lib.FALLBACKS:
@@ -163,7 +167,8 @@ class SFTEvalConfig:
                        f"{(self.batch_size, self.latency_samples)}")
 
   def decode_config(self) -> decoding.DecodeConfig:
-    return decoding.DecodeConfig(temperature=self.temperature, constrained=self.constrained)
+    return decoding.DecodeConfig(temperature=self.temperature, constrained=self.constrained,
+                                 expected_channels=tuple(self.expected_channels))
 
   def planner_options(self) -> dict[str, Any]:
     """``load``'s keyword arguments for a planner decoding as this config says."""
@@ -257,6 +262,10 @@ def _tiny() -> SFTConfig:
                    eval=SFTEvalConfig(batch_size=16, latency_samples=2))
 
 
+# FAST channels of the `small` preset's expected readout (SFTEvalConfig.expected_channels): lateral, heading.
+SMALL_EXPECTED_CHANNELS: tuple[int, ...] = (1, 2)
+
+
 def _small() -> SFTConfig:
   """The CPU demo (target <= 8 minutes per run on 2 cores). With glibc's malloc tunables
   (``dynvla_jax.hostenv``; ``python -m experiments.sft`` sets them) the Dynamics-CoT run alone with
@@ -292,12 +301,19 @@ def _small() -> SFTConfig:
   # Dynamics CoT, seeds 0 / 1 / 2): PDMS 78.4 / 76.9 / 77.9 against 76.9 / 75.8 / 74.6 at lambda_act 1,
   # and after RFT (DynVLA) 81.5 / 81.9 / 80.0 against 78.3 / 78.3 / 75.0. Inert without a CoT. It costs
   # closed loop: DynVLA's Driving Score 43.8 / 41.8 / 50.3 against 53.5 / 52.1 / 55.0 (README).
+  # The expected readout of the lateral and heading channels (not in the paper): the plan takes those
+  # DCT coefficients from the model's expected coefficient instead of the chosen id, so a curve is no
+  # longer rounded to FAST's 0.19 rad heading steps. Measured (2026-12-24, Dynamics CoT, the same
+  # greedy sequences, seeds 0-4): PDMS 78.74 / 77.97 / 78.66 / 77.96 / 76.33 against 78.37 / 76.91 /
+  # 77.95 / 77.63 / 76.31 from the chosen ids (+0.50, ahead in 5 of 5; seeds 3 and 4 held out from the
+  # choice); no CoT level (-0.03, seeds 0-2); after RFT +0.11 / +0.41 with / without CoT (README).
   return SFTConfig(model=_model("small", "S", ego_scale=SMALL_EGO_SCALE),
                    fast=fast.get_config("small", scale=5.0, bpe=False),
                    data=SFTDataConfig(world_preset="small"),
                    loss=SFTLossConfig(act=3.0, cot_input_noise=0.5, aux_bev=3.0),
                    optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
-                   loop=config_lib.LoopConfig(steps=1500, batch_size=16, log_every=50, ckpt_every=500))
+                   loop=config_lib.LoopConfig(steps=1500, batch_size=16, log_every=50, ckpt_every=500),
+                   eval=SFTEvalConfig(expected_channels=SMALL_EXPECTED_CHANNELS))
 
 
 def _base() -> SFTConfig:
@@ -746,7 +762,9 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
              other: bool = True) -> dict[str, Any]:
   """PDMS + sub-scores (overall, per family), ADE, validity, dynamics-token accuracy, batch-1 latency.
 
-  With ``other`` the policy is also scored with the opposite ``constrained`` setting.
+  With ``other`` the policy is also scored with the opposite ``constrained`` setting and FAST decoding
+  (the latter from the ids alone, so with the chosen ids' coefficients); with ``expected_channels``
+  the same sequences are also scored from the chosen ids alone ("argmax_readout").
   """
   traj, valid, vformat, exact, dyn, tokens = decode_all(planner, data, eval_cfg.batch_size)
   result = baselines.evaluate(traj, samples)
@@ -767,6 +785,10 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
     flip = dataclasses.replace(planner, relaxed_fast=not planner.relaxed_fast)
     p = flip.redecode(tokens, data.ego_state)
     out["relaxed" if flip.relaxed_fast else "strict"] = scored(p.trajectory, p.valid, p.valid_format)
+  if planner.decode.expected_channels:  # the same sequences, every coefficient the chosen id's
+    p = planner.redecode(tokens, data.ego_state)
+    out["argmax_readout"] = {"overall": baselines.evaluate(p.trajectory, samples)["overall"],
+                             "per_family": baselines.evaluate(p.trajectory, samples)["per_family"]}
   k = planner.vocab.num_dyn_tokens
   if k:
     truth = data.dynamics[:, :k]

@@ -60,6 +60,9 @@ class OptimConfig:
   # Average the gradients of this many consecutive steps before one update (optax.MultiSteps); the
   # learning-rate schedule then counts updates, i.e. steps / grad_accum (paper RFT: 6).
   grad_accum: int = 1
+  # Keep an exponential moving average of the params with this decay (0 = off; not in the paper) and
+  # save it as the checkpoint's weights, the ones evaluation and later stages load (``train.state``).
+  ema_decay: float = 0.0
 
   def __post_init__(self):
     n = "OptimConfig"
@@ -74,6 +77,7 @@ class OptimConfig:
     _check(0.0 <= self.b1 < 1.0 and 0.0 <= self.b2 < 1.0, n, "b1/b2", "floats in [0, 1)", (self.b1, self.b2))
     _check(self.weight_decay >= 0.0, n, "weight_decay", "a float >= 0", self.weight_decay)
     _check(self.grad_clip >= 0.0, n, "grad_clip", "a float >= 0", self.grad_clip)
+    _check(0.0 <= self.ema_decay < 1.0, n, "ema_decay", "a float in [0, 1)", self.ema_decay)
 
   def create(self, total_steps: int):
     """The optax transformation (see ``train.optimizer.make``)."""

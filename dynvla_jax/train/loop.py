@@ -52,7 +52,8 @@ class Task:
   summarize: Callable[[dict[str, Any]], dict[str, Any]] | None = None  # interval metrics -> logged row
   loss_terms: tuple[str, ...] = ()  # metric keys checked for NaN/inf (in this order, then "loss")
   progress_keys: tuple[str, ...] = ("loss",)  # shown in the progress bar
-  inference_params: Callable[[state_lib.TrainState], Params] = lambda s: s.params  # the "params" item
+  # The checkpoint's "params" item: the params, or their moving average under ``optim.ema_decay``.
+  inference_params: Callable[[state_lib.TrainState], Params] = state_lib.inference_params
   assets: Mapping[str, Any] = dataclasses.field(default_factory=dict)  # JSON stored with each checkpoint
   # Optional host batch handed to ``init`` as a second (jit) argument, for data-dependent inits (or
   # weights loaded from an earlier stage: passed as arguments, they never become compile-time constants).
@@ -137,8 +138,11 @@ def train(task: Task, optim: config_lib.OptimConfig, loop: config_lib.LoopConfig
   # Init arguments (a data batch, an earlier stage's weights) are replicated: init runs once, and a
   # replicated input needs no divisibility by the mesh.
   init_args = () if task.init_batch is None else (sharding.put_replicated(task.init_batch(), mesh),)
+  if optim.ema_decay > 0 and task.train_step is not None:
+    raise ValueError(f"optim.ema_decay={optim.ema_decay}: a parameter average is kept by the standard "
+                     f"train step only, and this stage replaces it (Task.train_step); set it to 0")
   state, state_shardings = state_lib.init_train_state(task.init, tx, init_key, mesh, *init_args,
-                                                      materialize=not start)
+                                                      materialize=not start, ema=optim.ema_decay > 0)
   if start:
     state = ckpt.restore_state(start, state)
     if int(jax.device_get(state.step)) != start:
@@ -148,7 +152,7 @@ def train(task: Task, optim: config_lib.OptimConfig, loop: config_lib.LoopConfig
   if task.train_step is not None:
     raw_step = task.train_step(tx, lr)
   else:
-    raw_step = state_lib.make_train_step(task.loss, tx, lr, task.post_update)
+    raw_step = state_lib.make_train_step(task.loss, tx, lr, task.post_update, optim.ema_decay)
 
   def counted_step(*args):
     traces[0] += 1  # runs at trace time only: counts compilations

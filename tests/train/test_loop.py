@@ -109,3 +109,45 @@ def test_load_params_validates_the_tree(tmp_path):
     checkpoints.load_params(wd, expected={**expected, "w": jax.ShapeDtypeStruct((4, 3), np.float32)})
   with pytest.raises(ValueError, match="missing extra"):
     checkpoints.load_params(wd, expected={**expected, "extra": jax.ShapeDtypeStruct((1,), np.float32)})
+
+
+def test_ema_is_the_averaged_params_and_is_what_the_checkpoint_saves(tmp_path):
+  decay = 0.8
+  optim = dataclasses.replace(OPTIM, ema_decay=decay)
+  # The same run without the average, step by step: the average is a function of its params alone.
+  task = toy.make_task()
+  tx = optimizer.make(OPTIM, 6)
+  mesh = sharding.make_mesh()
+  state, shardings = state_lib.init_train_state(task.init, tx, jax.random.fold_in(jax.random.key(0), 0), mesh)
+  step = state_lib.jit_train_step(state_lib.make_train_step(task.loss, tx, optimizer.schedule(OPTIM, 6)),
+                                  shardings, mesh)
+  ema = jax.tree.map(np.asarray, state.params)
+  for s in range(6):
+    state, _ = step(state, sharding.shard_batch(task.batch(s), mesh), jax.random.fold_in(jax.random.key(0), 1))
+    d = min(decay, (1 + s) / (10 + s))
+    ema = jax.tree.map(lambda e, p: d * e + (1 - d) * np.asarray(p), ema, state.params)
+
+  straight, resumed = str(tmp_path / "a"), str(tmp_path / "b")
+  res = loop.train(toy.make_task(), optim, _loop(6), straight)
+  loop.train(toy.make_task(), optim, _loop(4), resumed)
+  loop.train(toy.make_task(), optim, _loop(6), resumed)
+  chex.assert_trees_all_close(res.state.params, state.params, rtol=1e-6)  # the average does not steer training
+  chex.assert_trees_all_close(res.state.ema, ema, rtol=1e-5)
+  saved, _, _ = checkpoints.load_params(straight)
+  chex.assert_trees_all_equal(saved, jax.device_get(res.state.ema))
+  assert not np.allclose(saved["w"], np.asarray(res.state.params["w"]))
+  chex.assert_trees_all_equal(checkpoints.load_params(resumed)[0], saved)  # resumes bit-exactly
+
+
+def test_ema_errors_name_the_problem(tmp_path):
+  with pytest.raises(ValueError, match="ema_decay.*in \\[0, 1\\)"):
+    config_lib.OptimConfig(ema_decay=1.0)
+  with pytest.raises(ValueError, match="init_train_state"):
+    task = toy.make_task()
+    tx = optimizer.make(OPTIM, 2)
+    state, _ = state_lib.init_train_state(task.init, tx, jax.random.key(0), sharding.make_mesh())
+    state_lib.make_train_step(task.loss, tx, ema_decay=0.9)(state, task.batch(0), jax.random.key(1))
+  custom = dataclasses.replace(toy.make_task(), train_step=lambda tx, lr: state_lib.make_train_step(
+      toy.make_task().loss, tx))
+  with pytest.raises(ValueError, match="Task.train_step"):
+    loop.train(custom, dataclasses.replace(OPTIM, ema_decay=0.9), _loop(2), str(tmp_path))

@@ -99,13 +99,18 @@ def test_dynamics_cot_trains_evaluates_and_resumes(tmp_path, tok_dir, ds):
 def test_without_cot_needs_no_tokenizer(tmp_path, ds):
   """Also, end to end: the `small` preset's FAST without BPE (one action id per DCT symbol: the vocabulary
   reserves only the alphabet, and the fitted tokenizer saved in the workdir is what the policy loads), the
-  ordinal soft action targets (which need it) and the FAST symbol-position option (the vocabulary's tables
-  reach the saved policy). The dynamics test and the RFT tests' SFT run keep BPE."""
+  ordinal soft action targets (which need it), the FAST symbol-position option (the vocabulary's tables
+  reach the saved policy) and the expected readout (which needs it too, and is scored beside the chosen
+  ids). The dynamics test and the RFT tests' SFT run keep BPE."""
   wd = str(tmp_path / "none")
   opts = {"model.symbol_position": "true", "fast.bpe": "false", "loss.act_smoothing": "1.0",
-          "loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2"}
+          "loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2",
+          "eval.expected_channels": "1,2"}
   s = sft.main(_cfg(2, cot="none", **opts), wd, ds=ds)
   assert s["cot"] == "none" and s["horizon"] == 0 and "dynamics_accuracy" not in s
+  assert list(s["decoding"]["expected_channels"]) == [1, 2]
+  assert np.isfinite(s["argmax_readout"]["overall"]["pdms"])  # the same sequences from the chosen ids
+  assert set(s["argmax_readout"]["per_family"]) == set(s["per_family"])
   with pytest.raises(ValueError, match="expected a Dynamics-CoT policy"):
     sft.cot_oracle(sft.load(wd)[0], None, None)
   assert 0.0 <= s["validity"] <= 1.0 and np.isfinite(s["overall"]["pdms"])
