@@ -19,10 +19,11 @@ Log-probs: ``logps[b, i]`` is log pi(y_i | prefix, y_<i) under the model's own d
 (temperature 1, no mask), i.e. exactly what a training step recomputes from the same params, which is
 what GRPO's importance ratio needs. Tokens after EOA are PAD with log-prob 0.
 
-Action means: ``action_mean[b, i]`` is the mean FAST id index (``id - vocab.action_offset``) under the
-same distribution renormalised over the action ids, whatever token was chosen there. Without BPE the
-index is the rounded DCT coefficient (``fast_jax.decode``), so this is the model's expected coefficient
-at that position, the "expected" readout of ``DecodeConfig.expected_channels`` (``planner.decode_plan``).
+Action means (only under ``DecodeConfig.expected_channels``, else ``None``): ``action_mean[b, i]`` is
+the mean FAST id index (``id - vocab.action_offset``) under the same distribution renormalised over the
+action ids, whatever token was chosen there. Without BPE the index is the rounded DCT coefficient
+(``fast_jax.decode``), so this is the model's expected coefficient at that position, what the expected
+readout (``planner.decode_plan``) plans with.
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ class Generation:
   logps: jax.Array  # float32 [..., L] log pi(y_i | ...), 0 after EOA
   length: jax.Array  # int32 [...] tokens up to and including EOA (L if none)
   # float32 [..., L] mean action-id index under pi(. | ...) over the action ids (module doc), 0 after
-  # EOA; None for sequences that were not generated here (``Planner.redecode``).
+  # EOA; None unless generated under ``expected_channels`` (and for ids given, ``Planner.redecode``).
   action_mean: jax.Array | None = None
 
 
@@ -131,7 +132,9 @@ def _select(logits, position, remaining, done, key, vocab, config, prefix=None):
     token = jnp.where(position < prefix.shape[1], given, token)
   token = jnp.where(done, vocab_lib.PAD, token)
   logp = jnp.where(done, 0.0, jnp.take_along_axis(logp_all, token[:, None], axis=-1)[:, 0])
-  mean = jnp.where(done, 0.0, action_mean(logp_all, vocab))
+  # The mean costs a softmax over the action ids per step: only when a plan reads it.
+  mean = (jnp.where(done, 0.0, action_mean(logp_all, vocab)) if config.expected_channels
+          else jnp.zeros_like(logp))
   symbols = jnp.asarray(vocab.symbols_per_id())[token]
   remaining = remaining - jnp.where(done, 0, symbols)
   return token, logp, mean, remaining, done | (token == vocab_lib.EOA)
@@ -185,7 +188,8 @@ def decode_from_cache(model: policy_lib.Policy, params: Any, vocab: vocab_lib.Vo
            jnp.zeros((n, length), jnp.float32), jnp.zeros((n, length), jnp.float32), jnp.zeros(n, bool),
            jnp.full(n, vocab.num_symbols, jnp.int32))
   _, _, _, tokens, logps, means, _, _ = jax.lax.while_loop(cond, body, carry)
-  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens), action_mean=means)
+  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens),
+                    action_mean=means if config.expected_channels else None)
 
 
 def sequence_length(tokens: jax.Array) -> jax.Array:
@@ -249,7 +253,8 @@ def generate_recompute(model: policy_lib.Policy, params: Any, vocab: vocab_lib.V
            jnp.zeros((b, length), jnp.float32), jnp.zeros((b, length), jnp.float32), jnp.zeros(b, bool),
            jnp.full(b, vocab.num_symbols, jnp.int32))
   _, tokens, logps, means, _, _ = jax.lax.while_loop(cond, body, carry)
-  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens), action_mean=means)
+  return Generation(tokens=tokens, logps=logps, length=sequence_length(tokens),
+                    action_mean=means if config.expected_channels else None)
 
 
 def sequence_logps(model: policy_lib.Policy, params: Any, images: jax.Array, text: jax.Array,

@@ -128,7 +128,8 @@ def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: 
   traj, ok = fast_jax.decode(tables, ids, lengths, relaxed)
   if expected_channels:
     if gen.action_mean is None:
-      raise ValueError("decode_plan: expected_channels needs Generation.action_mean (a generated sequence)")
+      raise ValueError("decode_plan: expected_channels needs Generation.action_mean (a sequence generated "
+                       "under DecodeConfig.expected_channels)")
     n = tables.num_symbols
     # Without BPE the i-th action id after BOA is symbol i of the plan; a row holding fewer ids (only
     # when relaxed) keeps its decoded plan.

@@ -786,9 +786,8 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
     p = flip.redecode(tokens, data.ego_state)
     out["relaxed" if flip.relaxed_fast else "strict"] = scored(p.trajectory, p.valid, p.valid_format)
   if planner.decode.expected_channels:  # the same sequences, every coefficient the chosen id's
-    p = planner.redecode(tokens, data.ego_state)
-    out["argmax_readout"] = {"overall": baselines.evaluate(p.trajectory, samples)["overall"],
-                             "per_family": baselines.evaluate(p.trajectory, samples)["per_family"]}
+    argmax = baselines.evaluate(planner.redecode(tokens, data.ego_state).trajectory, samples)
+    out["argmax_readout"] = {"overall": argmax["overall"], "per_family": argmax["per_family"]}
   k = planner.vocab.num_dyn_tokens
   if k:
     truth = data.dynamics[:, :k]

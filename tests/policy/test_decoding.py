@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 from dynvla_jax.actions import fast, fast_jax, synthetic
-from dynvla_jax.models import dynamics_tokenizer as dt
 from dynvla_jax.models import policy as policy_lib
 from dynvla_jax.policy import decoding, planner as planner_lib, vocab as vocab_lib
-from dynvla_jax.world import text
+from tests.policy import common
 
 B = 4
 
@@ -23,16 +22,7 @@ def fast_tok():
 
 @pytest.fixture(scope="module")
 def setup(fast_tok):
-  vocab = vocab_lib.Vocab.create(dt.TokenizerConfig(), fast_tok, len(text.WORDS), horizon=1)
-  cfg = policy_lib.PolicyConfig(image_size=(32, 64), patch_size=16, text_len=text.MAX_WORDS + 1,
-                                vocab_size=vocab.size, max_len=vocab.max_len, **policy_lib.VARIANTS["mu"])
-  params = policy_lib.init_jit(cfg, jax.random.key(0))
-  rng = np.random.default_rng(0)
-  obs = planner_lib.Observation(images=rng.integers(0, 256, (B, 2, 32, 64, 3), dtype=np.uint8),
-                                instruction=rng.integers(1, len(text.WORDS), (B, text.MAX_WORDS)).astype(np.int32),
-                                ego_state=rng.normal(size=(B, 5)).astype(np.float32))
-  txt = planner_lib.text_ids(vocab, jnp.asarray(obs.instruction))
-  return vocab, cfg, params, obs, txt
+  return common.random_policy(fast_tok, B)
 
 
 def _jit_apply(model):
@@ -45,13 +35,6 @@ def _jit_apply(model):
 _sequence_logps = jax.jit(decoding.sequence_logps, static_argnums=0)  # the model is static
 
 
-def _run(fn, setup, config, key=0):
-  vocab, cfg, params, obs, txt = setup
-  model = policy_lib.Policy(cfg)
-  f = jax.jit(lambda p, i, t, e, k: fn(model, p, vocab, i, t, e, k, config))
-  return f(params, jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state), jax.random.key(key))
-
-
 def test_prefix_lm_mask():
   m = np.asarray(policy_lib.prefix_lm_mask(3, 6))
   assert m[:3, :3].all() and not m[:3, 3:].any()  # the prefix never sees targets
@@ -61,8 +44,8 @@ def test_prefix_lm_mask():
 @pytest.mark.parametrize("constrained", [False, True])
 def test_kv_cache_equals_full_recomputation_token_for_token(setup, constrained):
   cfg = decoding.DecodeConfig(constrained=constrained)
-  a = _run(decoding.generate, setup, cfg)
-  b = _run(decoding.generate_recompute, setup, cfg)
+  a = common.run(decoding.generate, setup, cfg)
+  b = common.run(decoding.generate_recompute, setup, cfg)
   np.testing.assert_array_equal(np.asarray(a.tokens), np.asarray(b.tokens))
   np.testing.assert_allclose(np.asarray(a.logps), np.asarray(b.logps), atol=1e-4)
   np.testing.assert_array_equal(np.asarray(a.length), np.asarray(b.length))
@@ -169,7 +152,7 @@ def test_one_prefix_serves_target_streams_of_any_length(setup):
 
 def test_logps_are_the_teacher_forced_log_probs(setup):
   vocab, cfg, params, obs, txt = setup
-  gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, constrained=True), key=3)
+  gen = common.run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, constrained=True), key=3)
   tf = _sequence_logps(policy_lib.Policy(cfg), params, jnp.asarray(obs.images), txt, jnp.asarray(obs.ego_state),
                        gen.tokens)
   live = np.arange(vocab.max_len)[None] < np.asarray(gen.length)[:, None]
@@ -186,7 +169,7 @@ def test_a_given_prefix_begins_the_sequence_and_decoding_goes_on_from_it(setup):
   conf = decoding.DecodeConfig()
   gen = jax.jit(lambda prefix: decoding.generate(model, params, vocab, jnp.asarray(obs.images), txt,
                                                  jnp.asarray(obs.ego_state), jax.random.key(0), conf, prefix))
-  free = _run(decoding.generate, setup, conf)
+  free = common.run(decoding.generate, setup, conf)
   p = vocab.num_dyn_tokens + 2
   same = gen(free.tokens[:, :p])
   np.testing.assert_array_equal(np.asarray(same.tokens), np.asarray(free.tokens))
@@ -209,32 +192,32 @@ def test_a_given_prefix_begins_the_sequence_and_decoding_goes_on_from_it(setup):
 
 def test_constrained_sampling_always_decodes(setup, fast_tok):
   vocab = setup[0]
-  gen = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5, constrained=True), key=7)
+  gen = common.run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5, constrained=True), key=7)
   plan = planner_lib.decode_plan(vocab, fast_jax.tables(fast_tok), gen)
   assert bool(jnp.all(plan.valid)), "a constrained sequence must parse and decode"
-  free = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5), key=7)
+  free = common.run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5), key=7)
   assert not bool(jnp.all(planner_lib.decode_plan(vocab, fast_jax.tables(fast_tok), free).valid_format))
 
 
 def test_top_k_one_is_greedy_and_keys_matter(setup):
-  greedy = _run(decoding.generate, setup, decoding.DecodeConfig(constrained=True))
-  top1 = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_k=1, constrained=True))
+  greedy = common.run(decoding.generate, setup, decoding.DecodeConfig(constrained=True))
+  top1 = common.run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_k=1, constrained=True))
   np.testing.assert_array_equal(np.asarray(greedy.tokens), np.asarray(top1.tokens))
-  s1 = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_p=0.9, constrained=True), 1)
-  s2 = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_p=0.9, constrained=True), 2)
+  s1 = common.run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_p=0.9, constrained=True), 1)
+  s2 = common.run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.0, top_p=0.9, constrained=True), 2)
   assert not np.array_equal(np.asarray(s1.tokens), np.asarray(s2.tokens))
 
 
 def test_cot_temperature_applies_to_the_cot_segment_only(setup):
   vocab = setup[0]
   a0 = vocab.action_start
-  greedy = _run(decoding.generate, setup, decoding.DecodeConfig())
-  mixed = [_run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5, cot_temperature=0.0), key)
+  greedy = common.run(decoding.generate, setup, decoding.DecodeConfig())
+  mixed = [common.run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5, cot_temperature=0.0), key)
            for key in (1, 2)]
   for m in mixed:  # a greedy CoT segment (BOD .. BOA) under any key, whatever the action temperature
     np.testing.assert_array_equal(np.asarray(m.tokens[:, :a0]), np.asarray(greedy.tokens[:, :a0]))
   assert not np.array_equal(np.asarray(mixed[0].tokens[:, a0:]), np.asarray(mixed[1].tokens[:, a0:]))
-  hot = _run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5), 1)
+  hot = common.run(decoding.generate, setup, decoding.DecodeConfig(temperature=1.5), 1)
   assert not np.array_equal(np.asarray(hot.tokens[:, :a0]), np.asarray(greedy.tokens[:, :a0]))
   with pytest.raises(ValueError, match="cot_temperature"):
     decoding.DecodeConfig(cot_temperature=-1.0)
