@@ -54,6 +54,23 @@ def constant_brake(ego_state: jax.Array, decel: float = BRAKE_DECEL) -> jax.Arra
   return jnp.stack([x, jnp.zeros_like(x), jnp.zeros_like(x)], -1)
 
 
+def slowed(trajectory: jax.Array, factor: float) -> jax.Array:
+  """Plans [..., 8, 3] driven along their own path at ``factor`` of their speed: the pose at time t is
+  the plan's pose at factor * t (linear between its poses, from the origin at t = 0).
+
+  What a point planner (the ego-status MLP) can do for caution: slow down everywhere alike. ``factor``
+  in (0, 1]; 1 returns the plans.
+  """
+  if not 0.0 < factor <= 1.0:
+    raise ValueError(f"slowed: expected a factor in (0, 1], got {factor!r}")
+  traj = jnp.asarray(trajectory)
+  full = jnp.concatenate([jnp.zeros_like(traj[..., :1, :]), traj], axis=-2)  # poses at 0 .. 8 steps
+  u = factor * jnp.arange(1, TRAJ_LEN + 1, dtype=traj.dtype)
+  lo = jnp.minimum(jnp.floor(u).astype(jnp.int32), TRAJ_LEN - 1)
+  w = (u - lo)[:, None]
+  return (1.0 - w) * full[..., lo, :] + w * full[..., lo + 1, :]
+
+
 def noisy_expert(trajectory: jax.Array, key: jax.Array, std: Sequence[float] = NOISE_STD) -> jax.Array:
   """The expert's plans [..., 8, 3] plus independent Gaussian noise of ``std`` per (x, y, heading)."""
   noise = jax.random.normal(key, trajectory.shape, trajectory.dtype) * jnp.asarray(std, trajectory.dtype)

@@ -24,6 +24,10 @@ the mean FAST id index (``id - vocab.action_offset``) under the same distributio
 action ids, whatever token was chosen there. Without BPE the index is the rounded DCT coefficient
 (``fast_jax.decode``), so this is the model's expected coefficient at that position, what the expected
 readout (``planner.decode_plan``) plans with.
+
+The risk-averse readout (``DecodeConfig.forward_quantile``, greedy only): the first action id is the
+q-quantile of the model's distribution over the action ids (``action_quantile``) instead of its argmax;
+the log-prob is still the model's, and decoding goes on from that id.
 """
 
 from __future__ import annotations
@@ -57,6 +61,14 @@ class DecodeConfig:
   # chosen id; the ids, the log-probs and the format check are unchanged. Needs FAST without BPE (one
   # symbol per id, ``Planner`` checks). () = every coefficient is the chosen id's.
   expected_channels: tuple[int, ...] = ()
+  # The risk-averse readout of the plan's speed (not in the paper): the first action id, FAST's DC
+  # coefficient of the forward channel (the plan's mean speed), is the ``forward_quantile``-quantile of
+  # the model's distribution over the action ids instead of its argmax: the slowest id below which the
+  # model puts at most that much mass. Under a cost that punishes running long (a collision zeroes
+  # PDMS) far more than falling short (progress only), a low quantile of the belief is the Bayes
+  # decision (the pinball loss). Greedy decoding only; needs FAST without BPE (``Planner`` checks).
+  # 0 = off (the argmax).
+  forward_quantile: float = 0.0
 
   def __post_init__(self):
     if not 0.0 <= self.temperature <= 10.0:
@@ -68,6 +80,12 @@ class DecodeConfig:
       raise ValueError(f"DecodeConfig.top_k: expected an int >= 0, got {self.top_k!r}")
     if not 0.0 < self.top_p <= 1.0:
       raise ValueError(f"DecodeConfig.top_p: expected a float in (0, 1], got {self.top_p!r}")
+    if not 0.0 <= self.forward_quantile < 1.0:
+      raise ValueError(f"DecodeConfig.forward_quantile: expected a float in [0, 1) (0 = off), got "
+                       f"{self.forward_quantile!r}")
+    if self.forward_quantile and self.temperature != 0.0:
+      raise ValueError(f"DecodeConfig.forward_quantile={self.forward_quantile}: a readout of greedy decoding, "
+                       f"expected temperature 0, got {self.temperature}")
     ch = self.expected_channels
     if (not isinstance(ch, tuple) or not all(isinstance(c, int) and c >= 0 for c in ch)
         or len(set(ch)) != len(ch)):
@@ -113,6 +131,14 @@ def action_mean(logp_all: jax.Array, vocab: vocab_lib.Vocab) -> jax.Array:
   return jnp.sum(p * jnp.arange(vocab.num_actions, dtype=p.dtype), axis=-1)
 
 
+def action_quantile(logits: jax.Array, vocab: vocab_lib.Vocab, q: float) -> jax.Array:
+  """The global id [...] of the ``q``-quantile of logits [..., V] renormalised over the action ids: the
+  lowest action id whose cumulative probability reaches q (without BPE, ids are ordered symbols)."""
+  lg = jax.lax.dynamic_slice_in_dim(logits, vocab.action_offset, vocab.num_actions, axis=-1)
+  cdf = jnp.cumsum(jax.nn.softmax(lg, axis=-1), axis=-1)
+  return (vocab.action_offset + jnp.argmax(cdf >= q, axis=-1)).astype(jnp.int32)
+
+
 def _select(logits, position, remaining, done, key, vocab, config, prefix=None):
   """The next token of every row, its model log-prob, its action mean and the updated bookkeeping.
 
@@ -124,6 +150,9 @@ def _select(logits, position, remaining, done, key, vocab, config, prefix=None):
   if config.constrained:
     masked = jnp.where(vocab.allowed_next(position, remaining), logits, NEG_INF)
   token = choose(masked, key, config)
+  if config.forward_quantile:
+    token = jnp.where(position == vocab.action_start, action_quantile(masked, vocab, config.forward_quantile),
+                      token)
   if config.cot_temperature is not None and config.cot_temperature != config.temperature:
     cot_token = choose(masked, key, dataclasses.replace(config, temperature=config.cot_temperature))
     token = jnp.where(position < vocab.action_start, cot_token, token)

@@ -95,21 +95,20 @@ class Plan:
 
 
 def check_expected_readout(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables,
-                           channels: tuple[int, ...]) -> None:
-  """ValueError unless ``channels`` can be read out as expectations: FAST without BPE, channels < D."""
+                           channels: tuple[int, ...], what: str = "DecodeConfig.expected_channels") -> None:
+  """ValueError unless ``channels`` can be read out from the distribution over the ids (expectations,
+  or the forward quantile, ``what``): FAST without BPE, channels < D."""
   if not channels:
     return
   if any(c >= tables.dims for c in channels):
-    raise ValueError(f"DecodeConfig.expected_channels: expected channels in [0, {tables.dims}) of the FAST "
-                     f"tokenizer, got {channels}")
+    raise ValueError(f"{what}: expected channels in [0, {tables.dims}) of the FAST tokenizer, got {channels}")
   sym = np.asarray(tables.token_sym)
   one = (vocab.num_actions == tables.num_tokens and vocab.action_cap >= tables.num_symbols
          and np.all(np.asarray(tables.token_len) == 1)
          and np.array_equal(sym[:, 0], np.arange(tables.num_tokens)))
   if not one:
-    raise ValueError("DecodeConfig.expected_channels: the expected readout needs FAST without BPE (one "
-                     "symbol per id, id i = symbol i; fast.bpe=false), but this policy's FAST ids merge "
-                     "symbols; set expected_channels=()")
+    raise ValueError(f"{what}: this readout needs FAST without BPE (one symbol per id, id i = symbol i; "
+                     "fast.bpe=false), but this policy's FAST ids merge symbols; turn it off")
 
 
 def decode_plan(vocab: vocab_lib.Vocab, tables: fast_jax.FastDecodeTables, gen: decoding.Generation,
@@ -170,6 +169,8 @@ class Planner:
     if self.fallback not in FALLBACKS:
       raise ValueError(f"Planner.fallback: expected one of {FALLBACKS}, got {self.fallback!r}")
     check_expected_readout(self.vocab, self.tables, self.decode.expected_channels)
+    if self.decode.forward_quantile:
+      check_expected_readout(self.vocab, self.tables, (0,), "DecodeConfig.forward_quantile")
 
   def check(self, obs: Observation) -> None:
     c = self.config

@@ -132,10 +132,16 @@ class EgoMLPConfig:
   loop: config_lib.LoopConfig = config_lib.LoopConfig(steps=4000, batch_size=256, log_every=100,
                                                       ckpt_every=1000)
   eval_batch: int = 64  # scenes per compiled PDM-score call
+  # Also score the plans slowed to this fraction of their speed along their own path
+  # (``baselines.slowed``; the summary's "slowed"): the MLP's counterpart of the policies' risk-averse
+  # speed readout, since a point regressor has no distribution to read a quantile from. 0 = not scored.
+  slow_factor: float = 0.0
 
   def __post_init__(self):
     _check(isinstance(self.eval_batch, int) and self.eval_batch >= 1, "EgoMLPConfig", "eval_batch",
            "an int >= 1", self.eval_batch)
+    _check(self.slow_factor == 0.0 or 0.0 < self.slow_factor <= 1.0, "EgoMLPConfig", "slow_factor",
+           "0 (off) or a factor in (0, 1]", self.slow_factor)
 
   def world_config(self) -> wconfig.WorldConfig:
     return wconfig.get_world_config(self.data.world_preset)
@@ -159,7 +165,10 @@ def _small() -> EgoMLPConfig:
   return EgoMLPConfig(
       data=DataConfig(world_preset="small"),
       optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100, weight_decay=0.0),
-      loop=config_lib.LoopConfig(steps=2000, batch_size=256, log_every=100, ckpt_every=1000))
+      loop=config_lib.LoopConfig(steps=2000, batch_size=256, log_every=100, ckpt_every=1000),
+      # Chosen on the val split (256 scenes, the seed-0 MLP; 2026-12-24): PDMS 76.9 / 79.9 / 82.4 / 82.9
+      # / 80.5 / 77.5 at factors 1 / 0.8 / 0.7 / 0.6 / 0.5 / 0.4.
+      slow_factor=0.6)
 
 
 def _base() -> EgoMLPConfig:
@@ -425,11 +434,14 @@ def main(config: EgoMLPConfig, workdir: str, *, overwrite: bool = False,
 
   Returns:
     {"method", "overall", "per_family", "count", "count_per_family", "constant_velocity" (its overall
-    metrics on the same samples), "constant_velocity_per_family", "training"}; metrics are fractions in
+    metrics on the same samples), "constant_velocity_per_family", "training", and "slowed" (the plans
+    slowed by ``slow_factor``) when that is set}; metrics are fractions in
     [0, 1] (ADE / FDE in metres) as ``baselines.evaluate`` returns them.
   """
   t_start = time.perf_counter()
-  loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS)
+  # The evaluation settings do not change training: a finished run is re-scored with new ones.
+  loop.prepare_workdir(workdir, config, overwrite=overwrite, outputs=OUTPUTS,
+                       resumable=loop.RESUMABLE_KEYS + ("eval_batch", "slow_factor"))
   cache = config.data.cache_dir or os.path.join(workdir, "data")
   train = load_data(config, "train", cache, dataset)
   test = load_data(config, "test", cache, dataset)
@@ -445,6 +457,11 @@ def main(config: EgoMLPConfig, workdir: str, *, overwrite: bool = False,
   scores = baselines.evaluate(plans, test, batch_size=config.eval_batch)
   cv = baselines.evaluate(np.asarray(baselines.constant_velocity(jnp.asarray(test.ego_state))), test,
                           batch_size=config.eval_batch)
+  slow = None
+  if config.slow_factor:
+    s = baselines.evaluate(np.asarray(baselines.slowed(jnp.asarray(plans), config.slow_factor)), test,
+                           batch_size=config.eval_batch)
+    slow = {"factor": config.slow_factor, "overall": s["overall"], "per_family": s["per_family"]}
   rows = metrics_lib.read(os.path.join(workdir, metrics_lib.METRICS_FILE))  # the whole run, all reruns
   rates = [r["steps_per_sec"] for r in rows if isinstance(r.get("steps_per_sec"), (int, float))
            and np.isfinite(r["steps_per_sec"])]
@@ -462,6 +479,8 @@ def main(config: EgoMLPConfig, workdir: str, *, overwrite: bool = False,
           "data_seconds": t_data, "train_seconds": t_train,
       },
   }
+  if slow is not None:
+    summary["slowed"] = slow
   summary["training"]["total_seconds"] = time.perf_counter() - t_start
   with open(os.path.join(workdir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=2)

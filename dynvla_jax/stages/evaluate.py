@@ -163,6 +163,28 @@ COT_ORACLE_NOTE = ("PDMS on the test split with the CoT each policy writes itsel
                    "informs the actions puts the true column well above the other two.")
 
 
+def risk_table(rows: Sequence[Mapping[str, Any]]) -> str:
+  """PDMS, NC and EP of each row read greedily and with the risk-averse speed (a policy's "risk_averse"
+  block, the ego MLP's "slowed" one); "" when no row has either."""
+  lines = ["| Model | greedy PDMS | risk-averse PDMS | NC | EP | setting |", "|---|---:|---:|---:|---:|---|"]
+  for r in rows:
+    other = r.get("risk_averse") or r.get("slowed")
+    if not other:
+      continue
+    o = other["overall"]
+    setting = (f"speed id at quantile {other['quantile']:g}" if "quantile" in other
+               else f"plans slowed to {other['factor']:g} of their speed")
+    lines.append(f"| {r['name']} | {100 * r['overall']['pdms']:.1f} | {100 * o['pdms']:.1f} | "
+                 f"{100 * o['nc']:.1f} | {100 * o['ep']:.1f} | {setting} |")
+  return "\n".join(lines) if len(lines) > 2 else ""
+
+
+RISK_NOTE = ("The risk-averse readout (not in the paper): a policy's plan takes its mean-speed FAST id at a low "
+             "quantile of its own distribution instead of the argmax (eval.risk_quantile), and the ego MLP, "
+             "which has no distribution, slows its plans alike everywhere (slow_factor); both settings were "
+             "chosen on the val split. PDMS zeroes a collision and only shortens the progress of a slow plan.")
+
+
 def row_from_summary(policy_dir: str) -> dict[str, Any]:
   """The row a finished SFT / RFT stage already wrote (its summary.json holds ``sft.evaluate``'s output)."""
   assets = policy_kind(policy_dir)
@@ -173,7 +195,8 @@ def row_from_summary(policy_dir: str) -> dict[str, Any]:
     summary = json.load(f)
   method = method_of(assets)
   keep = ("overall", "per_family", "count", "validity", "format_validity", "fast_exact", "latency_ms_batch1",
-          "dynamics_accuracy", "decoding", "fallback", "relaxed_fast", "sft", "pdms_gain")
+          "dynamics_accuracy", "decoding", "fallback", "relaxed_fast", "sft", "pdms_gain", "risk_averse",
+          "argmax_forward")
   cfg = config_lib.from_dict(sft.SFTConfig, assets["stage_config"])
   return {"method": method, "name": row_name(method), "policy_dir": os.path.abspath(policy_dir),
           "cot": assets["cot"], "horizon": assets["horizon"], "stage": assets["stage"],
@@ -209,7 +232,7 @@ def ego_mlp_row(workdir: str, expected_count: int | None = None) -> dict[str, An
     raise ValueError(f"--ego-mlp {workdir!r}: scored on {s.get('count')} test scenes, expected "
                      f"{expected_count} (the policies' test set)")
   return {"method": "ego_mlp", "name": row_name("ego_mlp"), "overall": s["overall"],
-          "per_family": s["per_family"], "count": s["count"]}
+          "per_family": s["per_family"], "count": s["count"], **({"slowed": s["slowed"]} if "slowed" in s else {})}
 
 
 # Tables ---------------------------------------------------------------------------------------------
@@ -409,6 +432,9 @@ def write_tables(rows: Sequence[Mapping[str, Any]], workdir: str, title: str = "
   text = main_table(rows, title=title) + "\n\nPDMS per scenario family (%)\n\n" + families_table(rows) + "\n"
   if oracles:
     text += "\nDoes the CoT inform the actions? (PDMS, %)\n\n" + cot_oracle_table(oracles) + "\n\n" + COT_ORACLE_NOTE + "\n"
+  risk = risk_table(rows)
+  if risk:
+    text += "\nThe risk-averse readout (%)\n\n" + risk + "\n\n" + RISK_NOTE + "\n"
   with open(os.path.join(workdir, "table.md"), "w") as f:
     f.write(text)
   out = {"rows": [dict(r) for r in rows], "table": text, "pdms": {r["method"]: r["overall"]["pdms"] for r in rows}}

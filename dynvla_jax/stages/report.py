@@ -199,6 +199,9 @@ def write(workdir: str, state: Mapping[str, Any]) -> str:
   if oracles:
     lines += ["## Does the CoT inform the actions?", "", evaluate.cot_oracle_table(oracles), "",
               evaluate.COT_ORACLE_NOTE, "", *oracle_findings(oracles), ""]
+  risk = evaluate.risk_table(rows)
+  if risk:
+    lines += ["## The risk-averse readout", "", risk, "", evaluate.RISK_NOTE, ""]
   lines += ["## PDMS per scenario family", "", evaluate.families_table(rows), ""]
   if figs["families"]:
     lines += [f"![PDMS per family]({figs['families']})", ""]

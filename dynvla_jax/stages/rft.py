@@ -179,9 +179,11 @@ def _small() -> RFTConfig:
                    data=RFTDataConfig(num_train=1024),
                    optim=config_lib.OptimConfig(peak_lr=2e-5, warmup_steps=20),
                    loop=config_lib.LoopConfig(steps=400, batch_size=4, log_every=10, ckpt_every=100),
-                   # Scored with the SFT preset's expected readout (sft.SMALL_EXPECTED_CHANNELS), so that the
-                   # SFT and RFT rows of a table are decoded alike; rollouts read the sampled ids.
-                   eval=sft.SFTEvalConfig(expected_channels=sft.SMALL_EXPECTED_CHANNELS))
+                   # Scored with the SFT preset's expected readout (sft.SMALL_EXPECTED_CHANNELS), and also
+                   # with its risk-averse speed readout (sft.SMALL_RISK_QUANTILE), so that the SFT and RFT
+                   # rows of a table are decoded alike; rollouts read the sampled ids.
+                   eval=sft.SFTEvalConfig(expected_channels=sft.SMALL_EXPECTED_CHANNELS,
+                                          risk_quantile=sft.SMALL_RISK_QUANTILE))
 
 
 def _base() -> RFTConfig:

@@ -158,17 +158,28 @@ class SFTEvalConfig:
   # (``DecodeConfig.expected_channels``: 0 forward, 1 lateral, 2 heading; needs FAST without BPE).
   # () = the chosen ids alone (the paper). The summary also scores the chosen ids ("argmax_readout").
   expected_channels: tuple[int, ...] = ()
+  # The risk-averse speed readout (``DecodeConfig.forward_quantile``; needs FAST without BPE and greedy
+  # decoding): the plan's mean-speed id is this quantile of the model's distribution instead of its
+  # argmax. 0 = off (the paper). The summary also scores the argmax speed ("argmax_forward").
+  forward_quantile: float = 0.0
+  # Score the risk-averse readout at this quantile *beside* the plans (the summary's "risk_averse"), while
+  # the plans keep ``forward_quantile``. 0 = not scored.
+  risk_quantile: float = 0.0
 
   def __post_init__(self):
     if self.fallback not in planner_lib.FALLBACKS:
       raise ValueError(f"SFTEvalConfig.fallback: expected one of {planner_lib.FALLBACKS}, got {self.fallback!r}")
+    if not 0.0 <= self.risk_quantile < 1.0 or (self.risk_quantile and self.temperature):
+      raise ValueError(f"SFTEvalConfig.risk_quantile: expected a float in [0, 1) (0 = off) with greedy "
+                       f"decoding, got {self.risk_quantile!r} at temperature {self.temperature}")
     if self.batch_size < 1 or self.latency_samples < 0:
       raise ValueError(f"SFTEvalConfig: expected batch_size >= 1 and latency_samples >= 0, got "
                        f"{(self.batch_size, self.latency_samples)}")
 
   def decode_config(self) -> decoding.DecodeConfig:
     return decoding.DecodeConfig(temperature=self.temperature, constrained=self.constrained,
-                                 expected_channels=tuple(self.expected_channels))
+                                 expected_channels=tuple(self.expected_channels),
+                                 forward_quantile=self.forward_quantile)
 
   def planner_options(self) -> dict[str, Any]:
     """``load``'s keyword arguments for a planner decoding as this config says."""
@@ -264,6 +275,11 @@ def _tiny() -> SFTConfig:
 
 # FAST channels of the `small` preset's expected readout (SFTEvalConfig.expected_channels): lateral, heading.
 SMALL_EXPECTED_CHANNELS: tuple[int, ...] = (1, 2)
+# The quantile of the risk-averse speed readout the `small` SFT and RFT runs also score
+# (SFTEvalConfig.risk_quantile). Chosen on the val split (256 scenes) over the seed-0-2 Dynamics-CoT SFT
+# policies, 2026-12-24: PDMS 84.2 / 84.8 / 86.0 / 86.9 / 85.9 / 85.2 / 83.9 / 82.6 at quantiles 0.01 /
+# 0.02 / 0.03 / 0.05 / 0.1 / 0.15 / 0.2 / 0.25, against 77.4 for the argmax.
+SMALL_RISK_QUANTILE = 0.05
 
 
 def _small() -> SFTConfig:
@@ -313,7 +329,7 @@ def _small() -> SFTConfig:
                    loss=SFTLossConfig(act=3.0, cot_input_noise=0.5, aux_bev=3.0),
                    optim=config_lib.OptimConfig(peak_lr=1e-3, warmup_steps=100),
                    loop=config_lib.LoopConfig(steps=1500, batch_size=16, log_every=50, ckpt_every=500),
-                   eval=SFTEvalConfig(expected_channels=SMALL_EXPECTED_CHANNELS))
+                   eval=SFTEvalConfig(expected_channels=SMALL_EXPECTED_CHANNELS, risk_quantile=SMALL_RISK_QUANTILE))
 
 
 def _base() -> SFTConfig:
@@ -764,7 +780,9 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
 
   With ``other`` the policy is also scored with the opposite ``constrained`` setting and FAST decoding
   (the latter from the ids alone, so with the chosen ids' coefficients); with ``expected_channels``
-  the same sequences are also scored from the chosen ids alone ("argmax_readout").
+  the same sequences are also scored from the chosen ids alone ("argmax_readout"); with
+  ``forward_quantile`` the policy is also decoded with the argmax speed id ("argmax_forward"), and with
+  ``eval_cfg.risk_quantile`` (and no ``forward_quantile``) with that quantile's speed id ("risk_averse").
   """
   traj, valid, vformat, exact, dyn, tokens = decode_all(planner, data, eval_cfg.batch_size)
   result = baselines.evaluate(traj, samples)
@@ -788,6 +806,15 @@ def evaluate(planner: planner_lib.Planner, samples: Any, data: SFTData, eval_cfg
   if planner.decode.expected_channels:  # the same sequences, every coefficient the chosen id's
     argmax = baselines.evaluate(planner.redecode(tokens, data.ego_state).trajectory, samples)
     out["argmax_readout"] = {"overall": argmax["overall"], "per_family": argmax["per_family"]}
+  # The other speed readout: a second generation, since every token after the speed id follows it.
+  q = 0.0 if planner.decode.forward_quantile else eval_cfg.risk_quantile
+  if planner.decode.forward_quantile or q:
+    other_q = dataclasses.replace(planner, decode=dataclasses.replace(planner.decode, forward_quantile=q))
+    q_traj, q_valid = decode_all(other_q, data, eval_cfg.batch_size)[:2]
+    scored = baselines.evaluate(q_traj, samples)
+    out["risk_averse" if q else "argmax_forward"] = {
+        "quantile": q, "validity": float(q_valid.mean()), "overall": scored["overall"],
+        "per_family": scored["per_family"]}
   k = planner.vocab.num_dyn_tokens
   if k:
     truth = data.dynamics[:, :k]

@@ -80,6 +80,15 @@ def test_baselines():
   sample = types.SimpleNamespace(ego_state=ego, trajectory=expert)
   plans = baselines.baseline_plans(sample, jax.random.key(0))
   assert set(plans) == set(baselines.METHODS)
+  # Slowed plans: half speed along the same path reaches at 4 s the pose the plan held at 2 s, and at
+  # 0.5 s half way from the origin to its first pose; factor 1 is the plan itself.
+  curve = np.stack([np.linspace(1, 8, 8) ** 1.5, 0.1 * np.linspace(1, 8, 8) ** 2, 0.02 * np.arange(1, 9)], -1)
+  half = np.asarray(baselines.slowed(curve[None], 0.5))[0]
+  np.testing.assert_allclose(half[1::2], curve[:4], rtol=1e-6)
+  np.testing.assert_allclose(half[0], 0.5 * curve[0], rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(baselines.slowed(curve, 1.0)), curve, rtol=1e-6)
+  with pytest.raises(ValueError, match=r"factor in \(0, 1\]"):
+    baselines.slowed(curve, 0.0)
 
 
 def test_evaluate_aggregates_per_family(catalogue):

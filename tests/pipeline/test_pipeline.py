@@ -241,6 +241,13 @@ def test_tables_and_scene_count_check():
   text = evaluate.main_table(rows)
   assert "|  95.0 |" in text and "15.0 |" in text and "89.0" in text
   assert evaluate.check_same_scenes(rows) == 16
+  assert evaluate.risk_table(rows) == ""  # no row was scored with the risk-averse readout
+  risky = {"quantile": 0.05, "overall": {"pdms": 0.861, "nc": 0.983, "ep": 0.76}}
+  slowed = {"factor": 0.6, "overall": {"pdms": 0.822, "nc": 0.949, "ep": 0.761}}
+  risk = evaluate.risk_table([rows[0], {**rows[1], "risk_averse": risky}, {**_row("ego_mlp", 0.775), "slowed": slowed}])
+  assert "| SFT + Dynamics CoT | 76.6 | 86.1 | 98.3 | 76.0 | speed id at quantile 0.05 |" in risk
+  assert "| Ego status MLP | 77.5 | 82.2 | 94.9 | 76.1 | plans slowed to 0.6 of their speed |" in risk
+  assert "Human" not in risk
   rows[1] = {**rows[1], "count": 8}
   with pytest.raises(ValueError, match="different test sets"):
     evaluate.check_same_scenes(rows)

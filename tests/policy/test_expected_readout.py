@@ -12,20 +12,9 @@ from dynvla_jax.models import policy as policy_lib
 from dynvla_jax.policy import decoding, planner as planner_lib, vocab as vocab_lib
 from dynvla_jax.world import text
 from tests.policy import common
+from tests.policy.conftest import B
 
-B = 4
 EXPECTED = (1, 2)  # lateral and heading
-
-
-@pytest.fixture(scope="module")
-def tok():
-  """FAST without BPE (one id per symbol, id i = symbol i)."""
-  return fast.fit(synthetic.trajectories(512, seed=0), fast.get_config("tiny", bpe=False))
-
-
-@pytest.fixture(scope="module")
-def policy(tok):
-  return common.random_policy(tok, B)
 
 
 def test_action_mean_is_the_teacher_forced_mean_over_the_action_ids(policy):

@@ -54,6 +54,13 @@ def test_main_trains_scores_and_resumes(tmp_path, world):
   assert [r["step"] for r in rows] == [2, 4, 6] and {"loss", "ade", "fde"} <= set(rows[-1])
   with pytest.raises(ValueError, match="different config"):
     stage.main(_config(6, hidden="48"), wd, dataset=world)
+  # The slowed plans are scored beside the plans; an evaluation setting, so the finished run is reused.
+  s3 = stage.main(_config(6, slow_factor="0.5"), wd, dataset=world)
+  assert s3["training"]["resumed_from"] == 6 and s3["overall"] == s2["overall"]
+  assert s3["slowed"]["factor"] == 0.5 and "slowed" not in s2
+  _check_scores(s3["slowed"]["overall"])
+  with pytest.raises(ValueError, match="slow_factor"):
+    _config(6, slow_factor="1.5")
 
   planner = stage.load(wd)
   test = stage.read_split(world, "test", 4, with_scene=False)

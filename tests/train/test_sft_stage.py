@@ -100,15 +100,17 @@ def test_without_cot_needs_no_tokenizer(tmp_path, ds):
   """Also, end to end: the `small` preset's FAST without BPE (one action id per DCT symbol: the vocabulary
   reserves only the alphabet, and the fitted tokenizer saved in the workdir is what the policy loads), the
   ordinal soft action targets (which need it), the FAST symbol-position option (the vocabulary's tables
-  reach the saved policy) and the expected readout (which needs it too, and is scored beside the chosen
-  ids). The dynamics test and the RFT tests' SFT run keep BPE."""
+  reach the saved policy), the expected readout and the forward quantile (which need it too, and are
+  scored beside the chosen ids and the argmax speed). The dynamics test and the RFT tests' SFT run keep BPE."""
   wd = str(tmp_path / "none")
   opts = {"model.symbol_position": "true", "fast.bpe": "false", "loss.act_smoothing": "1.0",
           "loss.aux_bev": "2.0", "loss.aux_bev_grid": "8", "loss.aux_bev_frames": "2",
-          "eval.expected_channels": "1,2"}
+          "eval.expected_channels": "1,2", "eval.forward_quantile": "0.1"}
   s = sft.main(_cfg(2, cot="none", **opts), wd, ds=ds)
   assert s["cot"] == "none" and s["horizon"] == 0 and "dynamics_accuracy" not in s
-  assert list(s["decoding"]["expected_channels"]) == [1, 2]
+  assert list(s["decoding"]["expected_channels"]) == [1, 2] and s["decoding"]["forward_quantile"] == 0.1
+  # The argmax speed id, decoded again beside the quantile's.
+  assert set(s["argmax_forward"]["per_family"]) == set(s["per_family"]) and 0 <= s["argmax_forward"]["validity"] <= 1
   assert np.isfinite(s["argmax_readout"]["overall"]["pdms"])  # the same sequences from the chosen ids
   assert set(s["argmax_readout"]["per_family"]) == set(s["per_family"])
   with pytest.raises(ValueError, match="expected a Dynamics-CoT policy"):
