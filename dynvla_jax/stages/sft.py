@@ -175,6 +175,11 @@ class SFTEvalConfig:
     if self.batch_size < 1 or self.latency_samples < 0:
       raise ValueError(f"SFTEvalConfig: expected batch_size >= 1 and latency_samples >= 0, got "
                        f"{(self.batch_size, self.latency_samples)}")
+    self.decode_config()  # the decoding settings' own errors now, not after training
+
+  def readouts(self) -> tuple[str, ...]:
+    """The fields set that read the model's distribution over the ordered FAST ids (need no BPE)."""
+    return tuple(k for k in ("expected_channels", "forward_quantile", "risk_quantile") if getattr(self, k))
 
   def decode_config(self) -> decoding.DecodeConfig:
     return decoding.DecodeConfig(temperature=self.temperature, constrained=self.constrained,
@@ -232,6 +237,9 @@ class SFTConfig:
     if self.k and self.loss.aux_bev > 0 and self.loss.cot_input_noise > 0 and self.loss.cot_input_source == "model":
       raise ValueError("SFTConfig.loss: aux_bev > 0 is not supported with cot_input_source='model' (the "
                        "model-fed pass has no auxiliary head); expected cot_input_source='uniform' or aux_bev=0")
+    if self.eval.readouts() and self.fast.bpe and not self.data.fast_dir:
+      raise ValueError(f"SFTConfig.eval: {', '.join(self.eval.readouts())} read the distribution over FAST "
+                       "ids that are single ordered symbols; expected fast.bpe=False, got fast.bpe=True")
     if self.loss.act_smoothing > 0 and self.fast.bpe and not self.data.fast_dir:
       raise ValueError(f"SFTConfig.loss.act_smoothing={self.loss.act_smoothing}: expected fast.bpe=False "
                        f"(ordinal soft targets need one rounded DCT coefficient per action id), got fast.bpe=True")

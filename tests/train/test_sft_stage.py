@@ -240,6 +240,13 @@ def test_act_smoothing_config_errors():
     _cfg(2, **{"loss.act_smoothing": "1.0", "fast.bpe": "true"})
   with pytest.raises(ValueError, match="cot_input_noise"):
     _cfg(2, **{"loss.cot_input_noise": "1.5"})
+  # The readouts' errors come with the config, before any training.
+  with pytest.raises(ValueError, match=r"forward_quantile: expected a float in \[0, 1\)"):
+    _cfg(2, **{"fast.bpe": "false", "eval.forward_quantile": "1.5"})
+  with pytest.raises(ValueError, match="risk_quantile: expected a float in"):
+    _cfg(2, **{"fast.bpe": "false", "eval.risk_quantile": "0.1", "eval.temperature": "1.0"})
+  with pytest.raises(ValueError, match="risk_quantile read the distribution over FAST ids.*fast.bpe=False"):
+    _cfg(2, **{"eval.risk_quantile": "0.1", "fast.bpe": "true"})
 
 
 def test_sft_loss_falls_on_a_fixed_dataset(tmp_path, ds):
