@@ -457,11 +457,6 @@ def main(config: EgoMLPConfig, workdir: str, *, overwrite: bool = False,
   scores = baselines.evaluate(plans, test, batch_size=config.eval_batch)
   cv = baselines.evaluate(np.asarray(baselines.constant_velocity(jnp.asarray(test.ego_state))), test,
                           batch_size=config.eval_batch)
-  slow = None
-  if config.slow_factor:
-    s = baselines.evaluate(np.asarray(baselines.slowed(jnp.asarray(plans), config.slow_factor)), test,
-                           batch_size=config.eval_batch)
-    slow = {"factor": config.slow_factor, "overall": s["overall"], "per_family": s["per_family"]}
   rows = metrics_lib.read(os.path.join(workdir, metrics_lib.METRICS_FILE))  # the whole run, all reruns
   rates = [r["steps_per_sec"] for r in rows if isinstance(r.get("steps_per_sec"), (int, float))
            and np.isfinite(r["steps_per_sec"])]
@@ -479,8 +474,10 @@ def main(config: EgoMLPConfig, workdir: str, *, overwrite: bool = False,
           "data_seconds": t_data, "train_seconds": t_train,
       },
   }
-  if slow is not None:
-    summary["slowed"] = slow
+  if config.slow_factor:
+    s = baselines.evaluate(np.asarray(baselines.slowed(jnp.asarray(plans), config.slow_factor)), test,
+                           batch_size=config.eval_batch)
+    summary["slowed"] = {"factor": config.slow_factor, "overall": s["overall"], "per_family": s["per_family"]}
   summary["training"]["total_seconds"] = time.perf_counter() - t_start
   with open(os.path.join(workdir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=2)

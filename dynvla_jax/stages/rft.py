@@ -531,8 +531,9 @@ def main(config: RFTConfig, workdir: str, *, overwrite: bool = False,
   if before is None:
     base = dataclasses.replace(base, decode=config.eval.decode_config(), fallback=config.eval.fallback,
                                relaxed_fast=config.eval.relaxed_fast)
-    before = sft.evaluate(base, test_samples, test, dataclasses.replace(config.eval, latency_samples=0),
-                          other=False)
+    # Only its plans' scores are kept: no latency, and no risk-averse block (a third decode).
+    before = sft.evaluate(base, test_samples, test,
+                          dataclasses.replace(config.eval, latency_samples=0, risk_quantile=0.0), other=False)
   summary["sft"] = {"overall": before["overall"], "per_family": before["per_family"],
                     "validity": before["validity"], "format_validity": before["format_validity"]}
   summary["pdms_gain"] = summary["overall"]["pdms"] - before["overall"]["pdms"]

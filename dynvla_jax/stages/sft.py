@@ -294,8 +294,9 @@ def _small() -> SFTConfig:
   """The CPU demo (target <= 8 minutes per run on 2 cores). With glibc's malloc tunables
   (``dynvla_jax.hostenv``; ``python -m experiments.sft`` sets them) the Dynamics-CoT run alone with
   every cache present took 6:04-6:47 over three seeds on 2026-12-24, against 6:47-8:35 without them
-  (README, "The SFT budget with the tunables"); 6:57 since it also scores the risk-averse readout. 1800 steps score no higher (77.75 against 77.74 over
-  three seeds) and 1300 cost 0.5 PDMS with the CoT and 1.1 without it, so the preset keeps 1500."""
+  (README, "The SFT budget with the tunables"); 6:57 since it also scores the risk-averse readout.
+  1800 steps score no higher (77.75 against 77.74 over three seeds) and 1300 cost 0.5 PDMS with the CoT
+  and 1.1 without it, so the preset keeps 1500."""
   # Trained from scratch, a small model needs a larger step than the paper's 1e-4 (which fine-tunes a
   # pretrained 8B model): 1e-3 with the paper's schedule shape. Batch 16: in a fixed CPU budget more
   # updates beat bigger batches (1500 x 16 trains in ~6 min at ~4.5 steps/s).
